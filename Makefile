@@ -1,0 +1,41 @@
+# Two commands do all set-up on a fresh clone: `make run` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+DURATION ?=
+export PYTHONPATH := $(CURDIR)
+export PIP_DISABLE_PIP_VERSION_CHECK := 1
+
+.PHONY: run test venv compose-check bench-motion bench-conformal bench-shield bench-ood bench-pipeline bench-latency bench-faults bench-pose2d clean
+
+$(STAMP): requirements.txt requirements-dev.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -r requirements-dev.txt
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+## make run [DURATION=30]: router + camera + pose2d + motion + shield on loopback, renders out/run.mp4
+run: $(STAMP)
+	$(PY) -m services $(if $(DURATION),--duration $(DURATION))
+
+## make test: offline compose validation + the whole test suite
+test: $(STAMP) compose-check
+	$(PY) -m pytest -q -p no:cacheprovider tests
+
+compose-check: $(STAMP)
+	$(VENV)/bin/check-jsonschema --builtin-schema vendor.compose-spec compose.yaml
+	$(VENV)/bin/docker-compose -f compose.yaml config --quiet
+
+bench-motion: $(STAMP)
+	$(PY) -m bench.bench_motion
+
+bench-conformal: $(STAMP)
+	$(PY) -m bench.bench_conformal
+
+bench-shield: $(STAMP)
+	$(PY) -m bench.bench_shield
+
+clean:
+	rm -rf out runs .pytest_cache

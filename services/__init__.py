@@ -1,0 +1,1 @@
+"""The four pipeline services: camera -> pose2d -> motion -> shield."""

@@ -1,0 +1,320 @@
+"""Conformal prediction sets (paper Sec. III-C): scores, calibrators, radii and the calibration artefact.
+
+Score per horizon step k and joint j: A = ||d||_2 / sqrt(lambda_max(C)) with d = truth - mean and C
+the predicted covariance. The set B(p_hat, alpha * sqrt(lambda_max(C))) is exactly {A <= alpha}, so
+it inherits whatever guarantee alpha was calibrated for:
+
+- ``per_cell`` (the paper): one alpha per (k, j); P(cell covered) >= 1 - eps for every cell.
+- ``pooled``: one alpha over all cells; the expected fraction of a window's cells covered >= 1 - eps.
+- ``max_score``: one alpha over the per-window maxima of A / w (w fixed per (k, j), fitted on a
+  disjoint split or all ones); P(all cells of a window covered) >= 1 - eps. This is what a shield
+  checking a whole plan against every joint and step needs (the union bound on per-cell sets is
+  vacuous at 130 cells).
+
+All quantiles carry the finite-sample correction: the ceil((1 - eps)(n + 1))-th smallest of n
+exchangeable scores. Too few scores for the level is an error, never an infinite or silently
+clipped radius. Invalid cells (NaN, non-finite or degenerate covariance) are masked, never scored.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from shared.joints import JOINT_NAMES
+
+COV_FLOOR_M2 = 1e-6  # (1 mm)^2: lambda_max below this is floored, so A stays finite
+SCORE_NAME = "A = ||d||_2 / sqrt(lambda_max(C))"
+ARTEFACT_VERSION = 1
+
+CalibratorKind = Literal["per_cell", "pooled", "max_score"]
+
+
+class CalibrationError(ValueError):
+    """Calibration impossible (too few scores) or an artefact that does not verify."""
+
+
+# --------------------------------------------------------------------------- scores
+
+
+def lambda_max(covs: np.ndarray, floor: float = COV_FLOOR_M2) -> np.ndarray:
+    """Largest eigenvalue of [..., 3, 3] covariances, floored; NaN where C is non-finite or not PSD."""
+    c = np.asarray(covs, dtype=np.float64)
+    finite = np.isfinite(c).all(axis=(-1, -2))
+    safe = np.where(finite[..., None, None], c, 0.0)
+    safe = 0.5 * (safe + np.swapaxes(safe, -1, -2))
+    eig = np.linalg.eigvalsh(safe)
+    psd = eig[..., 0] >= -1e-9 * np.maximum(np.abs(eig[..., -1]), floor)
+    return np.where(finite & psd, np.maximum(eig[..., -1], floor), np.nan)
+
+
+def scores_from_parts(residual_norm: np.ndarray, lam_max: np.ndarray) -> np.ndarray:
+    """A from ||d|| and lambda_max (both [...]); NaN propagates as 'invalid cell'."""
+    r = np.asarray(residual_norm, dtype=np.float64)
+    lam = np.asarray(lam_max, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = r / np.sqrt(lam)
+    return np.where(np.isfinite(a), a, np.nan)
+
+
+def nonconformity_scores(truth: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """Paper eq. (A): truth, means [..., 3], covs [..., 3, 3] -> A [...] (NaN for invalid cells)."""
+    d = np.asarray(truth, dtype=np.float64) - np.asarray(means, dtype=np.float64)
+    return scores_from_parts(np.linalg.norm(d, axis=-1), lambda_max(covs))
+
+
+def mahalanobis_scores(truth: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """sqrt(d^T C^-1 d) (ellipsoid ablation); always >= A for the same cell."""
+    d = np.asarray(truth, dtype=np.float64) - np.asarray(means, dtype=np.float64)
+    sol = np.linalg.solve(np.asarray(covs, dtype=np.float64), d[..., None])[..., 0]
+    m2 = (d * sol).sum(-1)
+    return np.where(np.isfinite(m2) & (m2 >= 0), np.sqrt(np.maximum(m2, 0.0)), np.nan)
+
+
+# --------------------------------------------------------------------------- quantiles
+
+
+def conformal_rank(n: int, eps: float) -> int:
+    """1-based rank ceil((1 - eps)(n + 1)) of the conformal quantile among n scores.
+
+    Raises CalibrationError when the rank exceeds n (the set would have to be unbounded)."""
+    if not 0.0 < eps < 1.0:
+        raise ValueError(f"epsilon must be in (0, 1), got {eps}")
+    # Subtract a hair so (1 - 0.01) * 100 = 99.00000000000001 rounds to 99, not 100.
+    k = math.ceil((1.0 - eps) * (n + 1) - 1e-9)
+    if k > n:
+        raise CalibrationError(
+            f"{n} calibration scores are too few for epsilon={eps}: need at least "
+            f"{math.ceil((1.0 - eps) / eps - 1e-9)}"
+        )
+    return max(k, 1)
+
+
+def conformal_quantile(scores: np.ndarray, eps: float) -> float:
+    """The ceil((1 - eps)(n + 1))-th smallest finite score (finite-sample corrected split conformal)."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    s = s[np.isfinite(s)]
+    k = conformal_rank(int(s.size), eps)
+    return float(np.partition(s, k - 1)[k - 1])
+
+
+def _check_scores(scores: np.ndarray) -> np.ndarray:
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 3:
+        raise ValueError(f"scores must be [N windows, K steps, J joints], got shape {s.shape}")
+    return s
+
+
+def calibrate_per_cell(scores: np.ndarray, eps: float) -> np.ndarray:
+    """The paper's calibrator: alpha[k, j] = conformal quantile of the cell's scores over windows."""
+    s = _check_scores(scores)
+    out = np.empty(s.shape[1:], dtype=np.float64)
+    for k in range(s.shape[1]):
+        for j in range(s.shape[2]):
+            out[k, j] = conformal_quantile(s[:, k, j], eps)
+    return out
+
+
+def calibrate_pooled(scores: np.ndarray, eps: float) -> np.ndarray:
+    """One alpha over all cells (average-over-cells guarantee), broadcast to [K, J].
+
+    Windows, not cells, are exchangeable: the rank is ceil((1 - eps)(n + 1) m) among the n m valid
+    scores (m = valid cells per window on average), slightly above the naive cell-level rank."""
+    s = _check_scores(scores)
+    flat = s[np.isfinite(s)]
+    n = int(np.isfinite(s).any(axis=(1, 2)).sum())
+    if n == 0:
+        raise CalibrationError("no valid calibration cell")
+    conformal_rank(n, eps)  # same minimum window count as per cell
+    k = min(math.ceil((1.0 - eps) * (n + 1) * flat.size / n - 1e-9), flat.size)
+    alpha = float(np.partition(flat, k - 1)[k - 1])
+    return np.full(s.shape[1:], alpha)
+
+
+def window_max_scores(scores: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Per-window max over valid cells of A / w ([N]); NaN for windows without a valid cell."""
+    s = _check_scores(scores)
+    w = np.ones(s.shape[1:]) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != s.shape[1:] or not (np.isfinite(w).all() and (w > 0).all()):
+        raise ValueError(f"weights must be positive and finite with shape {s.shape[1:]}")
+    z = s / w
+    valid = np.isfinite(z).any(axis=(1, 2))
+    out = np.full(s.shape[0], np.nan)
+    out[valid] = np.nanmax(z[valid], axis=(1, 2))
+    return out
+
+
+def calibrate_max_score(scores: np.ndarray, eps: float, weights: np.ndarray | None = None) -> np.ndarray:
+    """Joint (per-window) calibrator: alpha[k, j] = alpha* w[k, j], alpha* the conformal quantile of
+    the per-window maxima of A / w. Valid for any w fixed before seeing these scores."""
+    s = _check_scores(scores)
+    w = np.ones(s.shape[1:]) if weights is None else np.asarray(weights, dtype=np.float64)
+    return conformal_quantile(window_max_scores(s, w), eps) * w
+
+
+def fit_max_score_weights(scores: np.ndarray, level: float = 0.99) -> np.ndarray:
+    """Per-(k, j) normalisers for the max-score calibrator: the empirical ``level`` quantile of each
+    cell's scores, scaled to a maximum of 1. Must be fitted on windows disjoint from the ones that
+    calibrate alpha*, or the joint guarantee is lost."""
+    s = _check_scores(scores)
+    q = np.array([[np.nanquantile(s[:, k, j], level) for j in range(s.shape[2])] for k in range(s.shape[1])])
+    if not (np.isfinite(q).all() and (q > 0).all()):
+        raise CalibrationError("weights need finite positive scores in every cell")
+    return q / q.max()
+
+
+def calibrate(scores: np.ndarray, eps: float, kind: CalibratorKind, weights: np.ndarray | None = None) -> np.ndarray:
+    """Dispatch on calibrator kind; returns alpha [K, J]."""
+    if kind == "per_cell":
+        return calibrate_per_cell(scores, eps)
+    if kind == "pooled":
+        return calibrate_pooled(scores, eps)
+    if kind == "max_score":
+        return calibrate_max_score(scores, eps, weights)
+    raise ValueError(f"unknown calibrator kind {kind!r}")
+
+
+# --------------------------------------------------------------------------- sets
+
+
+def radii_from_alpha(covs: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """r = alpha * sqrt(lambda_max(C)); covs [..., K, J, 3, 3], alpha [K, J] -> [..., K, J].
+
+    NaN where C is invalid: the caller must treat that cell as having no set (fallback)."""
+    return np.asarray(alpha, dtype=np.float64) * np.sqrt(lambda_max(covs))
+
+
+def covered(truth: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Ball membership ||truth - centre|| <= r ([..., 3], [..., 3], [...] -> bool [...]); NaN -> False."""
+    dist = np.linalg.norm(np.asarray(truth, dtype=np.float64) - np.asarray(centers, dtype=np.float64), axis=-1)
+    with np.errstate(invalid="ignore"):
+        return dist <= np.asarray(radii, dtype=np.float64)
+
+
+def volume_paper_m3(radii: np.ndarray) -> float:
+    """The paper's 'mean set volume': a sphere with the mean radius, 4/3 pi mean(r)^3 (m^3)."""
+    r = np.asarray(radii, dtype=np.float64)
+    return float(4.0 / 3.0 * math.pi * np.nanmean(r) ** 3)
+
+
+def volume_mean_m3(radii: np.ndarray) -> float:
+    """Mean of per-sphere volumes, mean(4/3 pi r^3) (m^3), the authors' later metric."""
+    r = np.asarray(radii, dtype=np.float64)
+    return float(np.nanmean(4.0 / 3.0 * math.pi * r**3))
+
+
+# --------------------------------------------------------------------------- artefact
+
+
+class CalibrationArtefact(BaseModel):
+    """What ships beside the model: enough to reproduce and to refuse a mismatched model.
+
+    ``sha256`` is the hash of the canonical JSON of every other field; ``id`` its first 16 hex
+    digits (the calibration id on the occupancy wire)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    version: int = ARTEFACT_VERSION
+    epsilon: float = Field(gt=0.0, lt=1.0)
+    calibrator: CalibratorKind
+    score: str = SCORE_NAME
+    alpha: list[list[float]]  # [K, J]
+    weights: list[list[float]] | None = None  # max-score normalisers (alpha = alpha* w)
+    n_windows: int = Field(ge=1)
+    n_sequences: int = Field(ge=1)
+    k_pred: int = Field(ge=1)
+    dt_s: float = Field(gt=0.0)
+    joint_names: list[str] = Field(default_factory=lambda: list(JOINT_NAMES))
+    cov_floor_m2: float = COV_FLOOR_M2
+    data: dict[str, str | int | float | list[str]]  # split, subjects, protocol, phases, stride, ...
+    protocol: str
+    model_id: str
+    model_sha256: str
+    id: str = ""
+    sha256: str = ""
+
+    @field_validator("alpha")
+    @classmethod
+    def _alpha_ok(cls, v: list[list[float]]) -> list[list[float]]:
+        a = np.asarray(v, dtype=np.float64)
+        if a.ndim != 2 or not (np.isfinite(a).all() and (a > 0).all()):
+            raise ValueError("alpha must be a finite positive [K, J] array")
+        return v
+
+    def alpha_array(self) -> np.ndarray:
+        return np.asarray(self.alpha, dtype=np.float64)
+
+    def content_sha256(self) -> str:
+        body = self.model_dump(exclude={"id", "sha256"})
+        return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+    def sealed(self) -> "CalibrationArtefact":
+        digest = self.content_sha256()
+        return self.model_copy(update={"sha256": digest, "id": f"cal-{digest[:16]}"})
+
+
+def make_artefact(
+    alpha: np.ndarray, *, epsilon: float, calibrator: CalibratorKind, n_windows: int, n_sequences: int,
+    dt_s: float, data: dict[str, str | int | float | list[str]], protocol: str, model_id: str,
+    model_sha256: str, weights: np.ndarray | None = None,
+) -> CalibrationArtefact:
+    """Build and seal an artefact (alpha [K, J])."""
+    a = np.asarray(alpha, dtype=np.float64)
+    if a.shape[1] != len(JOINT_NAMES):
+        raise ValueError(f"alpha must have {len(JOINT_NAMES)} joints, got shape {a.shape}")
+    return CalibrationArtefact(
+        epsilon=epsilon, calibrator=calibrator, alpha=a.tolist(),
+        weights=None if weights is None else np.asarray(weights, dtype=np.float64).tolist(),
+        n_windows=n_windows, n_sequences=n_sequences, k_pred=a.shape[0], dt_s=dt_s, data=data,
+        protocol=protocol, model_id=model_id, model_sha256=model_sha256,
+    ).sealed()
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_calibration(artefact: CalibrationArtefact, path: str | Path) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(artefact.sealed().model_dump(), indent=1) + "\n")
+    return p
+
+
+def load_calibration(path: str | Path, model_path: str | Path | None = None) -> CalibrationArtefact:
+    """Load and verify an artefact; with ``model_path`` also check it was calibrated for that file.
+
+    Raises CalibrationError on a tampered/corrupt artefact or a model mismatch (the motion service
+    must then refuse conformal mode, not publish mis-calibrated sets)."""
+    try:
+        art = CalibrationArtefact.model_validate_json(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise CalibrationError(f"cannot read calibration artefact {path}: {exc}") from exc
+    if art.sha256 != art.content_sha256() or art.id != f"cal-{art.sha256[:16]}":
+        raise CalibrationError(f"calibration artefact {path} fails its sha256 check (edited or corrupt)")
+    if model_path is not None and file_sha256(model_path) != art.model_sha256:
+        raise CalibrationError(
+            f"calibration {art.id} was made for model sha256 {art.model_sha256[:12]}..., "
+            f"not {model_path}: recalibrate (python -m bench.bench_conformal)"
+        )
+    return art
+
+
+def conformal_radii(covs: np.ndarray, artefact: CalibrationArtefact) -> np.ndarray:
+    """Motion-service hook: predicted covs [K, J, 3, 3] (or [N, K, J, 3, 3]) -> set radii [K, J] (m).
+
+    NaN marks a cell without a valid covariance: publish it as invalid / fall back to ISO 13855."""
+    c = np.asarray(covs, dtype=np.float64)
+    alpha = artefact.alpha_array()
+    if c.shape[-4:-2] != alpha.shape or c.shape[-2:] != (3, 3):
+        raise ValueError(f"covs shape {c.shape} does not match calibration [K, J] = {alpha.shape}")
+    return radii_from_alpha(c, alpha)

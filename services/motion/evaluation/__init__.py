@@ -1,0 +1,1 @@
+"""Test protocols (literature and deployment), metrics and baselines of the motion model."""

@@ -1,0 +1,120 @@
+"""Training configuration: one pydantic model per stage, stages as data, two profiles.
+
+Profiles: ``deployment`` (J=13, world coordinates; stages 1-4) and ``literature`` (J=22, root
+removed; stages 1-3). Steps/batches sized for the 2-core CPU (motion_model.md §3): stage 1
+≈ 30 min, all stages ≈ 70 min at ≈ 1,300 samples/s on one thread.
+"""
+from __future__ import annotations
+
+import os
+from typing import Literal
+
+from pydantic import BaseModel, Field, model_validator
+
+from services.motion.model_config import MotionModelConfig
+
+
+class StageConfig(BaseModel):
+    """One training stage: what trains, which loss, how long."""
+
+    number: int
+    description: str
+    trains: Literal["backbone", "head", "all"]
+    init_from_stage: int | None = Field(None, description="start from this stage's best checkpoint")
+    steps: int = Field(ge=1)
+    batch_size: int = 256
+    lr: float = 1e-3
+    lr_final: float = 1e-5
+    warmup_steps: int = 300
+    weight_decay: float = 1e-4
+    clip_norm: float = 1.0
+    # Loss = nll_weight·NLL(m) + λ(t)·pose; λ linear from pose_weight_start to pose_weight_end.
+    nll_weight: float = 0.0
+    pose_loss: Literal["mpjpe_m", "l1_mm"] = "mpjpe_m"
+    pose_weight_start: float = 1.0
+    pose_weight_end: float = 1.0
+    velocity_weight: float = Field(1.0, description="siMLPe velocity loss (same unit as pose)")
+    estimated_input_fraction: float = Field(0.0, ge=0.0, le=1.0)
+    init_head_from_errors: bool = Field(False, description="σ bias = current RMS error")
+    select_by: Literal["mpjpe", "nll"] = "mpjpe"
+    max_mpjpe_increase: float = Field(0.05, description="nll selection: allowed MPJPE rise")
+    eval_every: int = 500
+    max_minutes: float = Field(45.0, description="safety stop (checkpoint kept)")
+
+    @model_validator(mode="after")
+    def _check(self) -> "StageConfig":
+        if self.trains == "head" and self.nll_weight <= 0:
+            raise ValueError(f"stage {self.number}: trains=head needs nll_weight > 0")
+        if self.trains == "backbone" and self.nll_weight > 0:
+            raise ValueError(f"stage {self.number}: head is frozen, nll_weight must be 0")
+        return self
+
+
+class AugmentConfig(BaseModel):
+    time_reversal_p: float = 0.5
+    mirror_p: float = 0.0
+    scale_range: tuple[float, float] = (1.0, 1.0)
+
+
+class ProfileConfig(BaseModel):
+    name: Literal["literature", "deployment"]
+    model: MotionModelConfig
+    train_subjects: tuple[str, ...] = ("S1", "S6", "S7", "S8", "S9")
+    valid_subjects: tuple[str, ...] = ("S11",)
+    phases: tuple[int, ...] = (0, 1)
+    augment: AugmentConfig = AugmentConfig()
+    valid_windows: int = 4096
+    seed: int = 420
+    stages: dict[int, StageConfig]
+    final_stage: int
+    threads: int = Field(default_factory=lambda: int(os.environ.get("HRC_TORCH_THREADS", "1")))
+
+
+def _stages(with_stage4: bool, stage1_steps: int) -> dict[int, StageConfig]:
+    stages = {
+        1: StageConfig(
+            number=1, description="deterministic base predictor: MPJPE + velocity loss, GT inputs",
+            trains="backbone", steps=stage1_steps, lr=1e-3, warmup_steps=300,
+        ),
+        2: StageConfig(
+            number=2, description="uncertainty head only (backbone frozen), Gaussian NLL",
+            trains="head", init_from_stage=1, steps=1500, lr=1e-3, warmup_steps=100,
+            nll_weight=1.0, pose_weight_start=0.0, pose_weight_end=0.0, velocity_weight=0.0,
+            init_head_from_errors=True, select_by="nll", eval_every=250,
+        ),
+        3: StageConfig(
+            number=3, description="end to end, NLL + λ·L1(mm), λ 1 -> 0.1",
+            trains="all", init_from_stage=2, steps=1500, lr=2e-4, warmup_steps=100,
+            nll_weight=1.0, pose_loss="l1_mm", pose_weight_start=1.0, pose_weight_end=0.1,
+            velocity_weight=0.0, select_by="nll", eval_every=250,
+        ),
+    }
+    if with_stage4:
+        stages[4] = StageConfig(
+            number=4, description="fine-tune on estimated inputs with covariances (half of batch)",
+            trains="all", init_from_stage=3, steps=1500, lr=1e-4, warmup_steps=100,
+            nll_weight=1.0, pose_loss="l1_mm", pose_weight_start=0.1, pose_weight_end=0.1,
+            velocity_weight=0.0, estimated_input_fraction=0.5, select_by="nll", eval_every=250,
+        )
+    return stages
+
+
+def profile(name: str) -> ProfileConfig:
+    """The named training profile (config data; the loop is the same for all)."""
+    if name == "deployment":
+        return ProfileConfig(
+            name="deployment",
+            model=MotionModelConfig(num_joints=13, canonicalize=True, hip_joints=(7, 8)),
+            augment=AugmentConfig(time_reversal_p=0.5, mirror_p=0.5, scale_range=(0.92, 1.08)),
+            stages=_stages(True, stage1_steps=6000),
+            final_stage=4,
+        )
+    if name == "literature":
+        return ProfileConfig(
+            name="literature",
+            model=MotionModelConfig(num_joints=22, canonicalize=False),
+            augment=AugmentConfig(time_reversal_p=0.5),
+            stages=_stages(False, stage1_steps=8000),
+            final_stage=3,
+        )
+    raise ValueError(f"unknown profile {name!r}; use 'deployment' or 'literature'")

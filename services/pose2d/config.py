@@ -1,0 +1,71 @@
+"""Settings of the pose2d service (env ``HRC_POSE2D_<FIELD>``, flags ``--field-name``)."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared.config import CsvList
+
+EVENT_TYPES = ("sim_occlusion", "missing_person", "lr_swap")
+
+
+class Pose2DSettings(BaseSettings):
+    """pose2d: 2D detection per view, stereo triangulation with covariance, publishes pose3d."""
+
+    model_config = SettingsConfigDict(env_prefix="HRC_POSE2D_", extra="ignore")
+
+    backend: Literal["sim"] = Field(
+        "sim", description="2D detector: 'sim' = simulated detector on simulator truth (YOLO26: issue 6)")
+    cams: CsvList = Field(default_factory=list,
+                          description="the two camera ids to triangulate from; empty: the first two of the calibration")
+    # ---- simulated detector (notes §3.5); every output is tagged source='simulated'
+    seed: int = Field(0, description="seed of the simulated noise and OOD events")
+    alpha: float = Field(0.5, gt=0, le=5, description="noise scale: sigma_j = kappa_j * sqrt(box area) * alpha")
+    frame_log_sigma: float = Field(0.25, ge=0, le=2, description="std of the per-frame log-normal sigma multiplier")
+    noise: Literal["gaussian", "laplace", "student_t"] = Field("gaussian", description="unit-variance residual law")
+    offset_std_m: float = Field(0.025, ge=0, le=0.2,
+                                description="per-subject, per-joint 3D offset projected into both views (true cross-view correlation)")
+    offset_frame_std_m: float = Field(0.01, ge=0, le=0.2, description="per-frame 3D offset shared by both views")
+    sigma_miscal: float = Field(1.0, gt=0, le=10, description="reported sigma = true sigma * this (1: calibrated)")
+    ood_rate: float = Field(0.05, ge=0, lt=0.5, description="fraction of frames in a simulated OOD event (paper eps_OOD = 5 %)")
+    event_frames_min: int = Field(3, ge=1, description="shortest OOD event (frames)")
+    event_frames_max: int = Field(12, ge=1, description="longest OOD event (frames)")
+    event_types: CsvList = Field(default_factory=lambda: list(EVENT_TYPES), description="OOD events drawn uniformly")
+    occlusion_px_min: float = Field(30.0, ge=0, description="occluder displacement, smallest (px)")
+    occlusion_px_max: float = Field(100.0, ge=0, description="occluder displacement, largest (px)")
+    occlusion_sigma_factor: float = Field(0.5, gt=0, le=1,
+                                          description="reported sigma of occluded joints = nominal * this (over-confident)")
+    box_margin: float = Field(0.1, ge=0, le=1, description="person box = joint box grown by this fraction per side")
+    # ---- triangulation
+    cross_view: Literal["calibrate", "fixed"] = Field(
+        "calibrate", description="'calibrate': scale factors + cross-view correlation from the first "
+        "calibrate_frames non-OOD frames against truth (sim backend); 'fixed': cross_corr_u/v")
+    calibrate_frames: int = Field(100, ge=10, description="frames of the cross-view calibration set")
+    cross_corr_u: float = Field(0.0, ge=-0.99, le=0.99, description="cross-view correlation of u (fixed / until calibrated)")
+    cross_corr_v: float = Field(0.0, ge=-0.99, le=0.99, description="cross-view correlation of v (fixed / until calibrated)")
+    eps_m: float = Field(0.01, ge=0, le=0.5, description="isotropic std added to every 3D covariance (m)")
+    min_confidence: float = Field(0.3, ge=0, le=1, description="a joint below this in either view makes the pose OOD")
+    max_abs_m: float = Field(10.0, gt=0, description="|X| beyond this (m): triangulation failed")
+    max_std_m: float = Field(0.5, gt=0, description="a 3D std above this (m): triangulation failed")
+    # ---- runtime
+    stale_s: float = Field(0.5, gt=0, description="inputs older than this (capture stamp) are rejected as stale")
+    calibration_timeout_s: float = Field(0.0, ge=0, description="give up waiting for the calibration (0: wait forever)")
+    calibration_retry_s: float = Field(1.0, gt=0, description="period of calibration queries")
+    log_every_s: float = Field(10.0, gt=0, description="period of the counters/timing log line")
+
+    @model_validator(mode="after")
+    def _check(self) -> "Pose2DSettings":
+        if self.event_frames_min > self.event_frames_max:
+            raise ValueError(f"event_frames_min={self.event_frames_min} > event_frames_max={self.event_frames_max}")
+        if self.occlusion_px_min > self.occlusion_px_max:
+            raise ValueError(f"occlusion_px_min={self.occlusion_px_min} > occlusion_px_max={self.occlusion_px_max}")
+        bad = [e for e in self.event_types if e not in EVENT_TYPES]
+        if bad:
+            raise ValueError(f"event_types {bad} unknown; choose from {EVENT_TYPES}")
+        if self.ood_rate > 0 and not self.event_types:
+            raise ValueError("ood_rate > 0 needs at least one event type")
+        if self.cams and len(self.cams) != 2:
+            raise ValueError(f"cams={self.cams}: stereo triangulation takes exactly two cameras")
+        return self

@@ -1,0 +1,80 @@
+"""The 2D detector interface (notes §3.5): one call per stereo tick, per view a list of people.
+
+Backends: :class:`services.pose2d.simulated_detector.SimulatedDetector` (simulator ground truth,
+never pixels) now; a YOLO26-pose backend (images only, per-joint sigma from the RLE head) plugs in
+through :class:`ImageDetector` later (issue 6). Pixels are those of the original, distorted image;
+undistortion belongs to triangulation.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from shared.joints import NUM_JOINTS
+from shared.messages import SimTruth
+
+
+@dataclass(frozen=True)
+class Detection2D:
+    """One person in one view. Arrays follow shared.joints order (13 joints)."""
+
+    cam: str
+    keypoints: np.ndarray  # [13, 2] px, original (distorted) image
+    cov: np.ndarray  # [13, 2, 2] px^2, reported covariance of keypoints
+    confidence: np.ndarray  # [13] in [0, 1] (visibility / keypoint confidence)
+    box: np.ndarray  # [4] px: x0, y0, x1, y1
+    score: float  # person score in [0, 1]
+    source: str  # 'simulated' | 'yolo' | ...
+    ood: bool = False  # the detector itself knows this view is unusable (simulator events)
+    ood_reason: str = ""
+    ood_score: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.keypoints.shape != (NUM_JOINTS, 2) or self.cov.shape != (NUM_JOINTS, 2, 2):
+            raise ValueError(f"Detection2D shapes {self.keypoints.shape}/{self.cov.shape}, want (13, 2)/(13, 2, 2)")
+        if self.confidence.shape != (NUM_JOINTS,) or self.box.shape != (4,):
+            raise ValueError(f"Detection2D confidence/box shapes {self.confidence.shape}/{self.box.shape}")
+
+
+@dataclass(frozen=True)
+class StereoInput:
+    """What one tick gives a detector: the capture stamp and seq, the camera ids, and either the
+    images (real backends) or the simulator truth (simulated backend only)."""
+
+    stamp: float
+    seq: int
+    cams: tuple[str, ...]
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # cam -> HxWx3 BGR uint8
+    truth: SimTruth | None = None
+
+
+@runtime_checkable
+class Detector2D(Protocol):
+    """Any 2D pose backend: per camera id, the people detected in that view (possibly none)."""
+
+    name: str
+
+    def detect(self, tick: StereoInput) -> dict[str, list[Detection2D]]: ...
+
+
+class ImageDetector:
+    """Base for backends that see each image on its own (YOLO): ``detect`` runs ``detect_image`` per view
+    and never reads ``tick.truth``, so an image backend cannot see ground truth by construction."""
+
+    name = "image"
+
+    def detect_image(self, cam: str, image: np.ndarray) -> list[Detection2D]:
+        raise NotImplementedError
+
+    def detect(self, tick: StereoInput) -> dict[str, list[Detection2D]]:
+        missing = [c for c in tick.cams if c not in tick.images]
+        if missing:
+            raise ValueError(f"no image for cameras {missing}")
+        return {c: self.detect_image(c, tick.images[c]) for c in tick.cams}
+
+
+def best(dets: list[Detection2D]) -> Detection2D | None:
+    """The highest-scoring person of a view (single-person pipeline; association comes with issue 6)."""
+    return max(dets, key=lambda d: d.score) if dets else None

@@ -1,0 +1,59 @@
+"""What the shield knows about each person's occupancy stream at cycle time.
+
+The shield trusts nothing it cannot check: the Inbox rejects malformed, wrong-shaped, NaN, stale and
+out-of-order messages (counted by reason); this subclass also remembers *when* and *on which key* a
+message was rejected, because a rejected newest message means the newest information is missing,
+so the older valid one must not keep the robot going."""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+from shared.inbox import Inbox, Received
+from shared.keys import chunk
+from shared.messages import Occupancy
+
+
+@dataclass(frozen=True)
+class StreamState:
+    """One occupancy key: its newest valid message (or None) and its newest rejection (monotonic s)."""
+
+    key: str
+    human: str
+    rec: Received[Occupancy] | None
+    last_reject_mono: float | None
+
+
+class OccupancyInbox(Inbox[Occupancy]):
+    """Inbox of Occupancy that also records the last rejection per key."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        self._rej_lock = threading.Lock()
+        self._rejected: dict[str, float] = {}
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+
+    def handle(self, key: str, payload: bytes) -> Received[Occupancy] | None:
+        rec = super().handle(key, payload)
+        if rec is None:
+            with self._rej_lock:
+                self._rejected[key] = time.monotonic()
+        return rec
+
+    def streams(self) -> list[StreamState]:
+        latest = self.latest()
+        with self._rej_lock:
+            rejected = dict(self._rejected)
+        out = []
+        for key in sorted(set(latest) | set(rejected)):
+            rec = latest.get(key)
+            human = rec.msg.human if rec is not None else _human_of(key)
+            out.append(StreamState(key, human, rec, rejected.get(key)))
+        return out
+
+
+def _human_of(key: str) -> str:
+    try:
+        return chunk(key, 2)
+    except IndexError:
+        return key

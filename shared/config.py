@@ -1,0 +1,66 @@
+"""Service configuration: one pydantic-settings model per service.
+
+Precedence (lowest first): field defaults < environment (``HRC_<SERVICE>_<FIELD>``, as compose sets
+them) < CLI flags (``--field-name``). Zenoh connection settings are shared by every service
+(:class:`shared.zenoh_session.ZenohConfig`, env ``HRC_ZENOH_*``, flags ``--zenoh-*``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import typing
+from typing import Any, TypeVar
+
+from pydantic import BeforeValidator
+from pydantic_settings import BaseSettings, NoDecode
+
+S = TypeVar("S", bound=BaseSettings)
+
+
+def _split_csv(value: Any) -> Any:
+    if isinstance(value, str):
+        value = value.strip()
+        if value.startswith("["):
+            return json.loads(value)
+        return [x.strip() for x in value.split(",") if x.strip()]
+    return value
+
+
+# A list of strings that env vars and flags give comma-separated (``a,b``) or as JSON.
+CsvList = typing.Annotated[list[str], NoDecode, BeforeValidator(_split_csv)]
+
+
+def _flag(name: str, prefix: str) -> str:
+    return f"--{prefix}{name.replace('_', '-')}"
+
+
+def add_flags(parser: argparse.ArgumentParser, cls: type[BaseSettings], prefix: str = "") -> None:
+    """One ``--flag`` per field; values are strings (lists: comma-separated) that pydantic coerces."""
+    group = parser.add_argument_group(cls.__name__)
+    for name, field in cls.model_fields.items():
+        ann = field.annotation
+        origin = typing.get_origin(ann)
+        help_ = (field.description or "") + f" (default: {field.default!r})"
+        if ann is bool:
+            group.add_argument(_flag(name, prefix), dest=prefix + name, default=None,
+                               type=lambda s: s.lower() in ("1", "true", "yes", "on"), help=help_)
+        elif origin in (list, tuple):
+            group.add_argument(_flag(name, prefix), dest=prefix + name, default=None,
+                               type=lambda s: [x for x in s.split(",") if x], help=help_)
+        else:
+            group.add_argument(_flag(name, prefix), dest=prefix + name, default=None, help=help_)
+
+
+def from_args(cls: type[S], ns: argparse.Namespace, prefix: str = "") -> S:
+    """Build settings from env + the parsed flags that were given."""
+    given: dict[str, Any] = {}
+    for name in cls.model_fields:
+        val = getattr(ns, prefix + name, None)
+        if val is not None:
+            given[name] = val
+    return cls(**given)
+
+
+def dump(settings: BaseSettings) -> str:
+    """Resolved config as one JSON line for the start-up log."""
+    return json.dumps(settings.model_dump(mode="json"), sort_keys=True)

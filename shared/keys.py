@@ -1,0 +1,61 @@
+"""Key expressions of the wire contract (one fact per chunk, so ``*`` works)."""
+from __future__ import annotations
+
+import re
+
+ROOT = "hrc"
+_CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+
+def _chunk(name: str, what: str) -> str:
+    if not _CHUNK.match(name):
+        raise ValueError(f"{what} {name!r} must match {_CHUNK.pattern} (no '/', '*', '$', '@')")
+    return name
+
+
+def camera_frame(cam: str) -> str:
+    return f"{ROOT}/camera/{_chunk(cam, 'camera id')}/frame"
+
+
+def sim_truth(human: str) -> str:
+    """Simulator ground truth (evaluation only; a real deployment has no such key)."""
+    return f"{ROOT}/sim/{_chunk(human, 'human id')}/truth"
+
+
+CALIBRATION = f"{ROOT}/config/calibration"
+
+
+def pose3d(human: str) -> str:
+    return f"{ROOT}/pose/{_chunk(human, 'human id')}/pose3d"
+
+
+def prediction(human: str) -> str:
+    return f"{ROOT}/motion/{_chunk(human, 'human id')}/prediction"
+
+
+def occupancy(human: str) -> str:
+    return f"{ROOT}/occupancy/{_chunk(human, 'human id')}"
+
+
+def shield_command(robot: str) -> str:
+    return f"{ROOT}/shield/{_chunk(robot, 'robot id')}/command"
+
+
+def shield_status(robot: str) -> str:
+    return f"{ROOT}/shield/{_chunk(robot, 'robot id')}/status"
+
+
+def alive(service: str, instance: str) -> str:
+    return f"{ROOT}/alive/{_chunk(service, 'service')}/{_chunk(instance, 'instance')}"
+
+
+ALL_FRAMES = f"{ROOT}/camera/*/frame"
+ALL_SIM_TRUTH = f"{ROOT}/sim/*/truth"
+ALL_POSE3D = f"{ROOT}/pose/*/pose3d"
+ALL_OCCUPANCY = f"{ROOT}/occupancy/**"
+ALL_ALIVE = f"{ROOT}/alive/**"
+
+
+def chunk(key: str, index: int) -> str:
+    """The ``index``-th '/'-chunk of a concrete key (e.g. the human id of an occupancy key)."""
+    return str(key).split("/")[index]

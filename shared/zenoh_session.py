@@ -1,0 +1,86 @@
+"""Zenoh session factory: client (every service) or router (embedded default), from settings.
+
+Defaults follow docs/notes/zenoh.md: lease 1 s (a hung peer is noticed in about a second),
+connect retry forever (start order does not matter), multicast scouting off, SHM off (portable)."""
+from __future__ import annotations
+
+import json
+import logging
+from typing import Literal
+
+import zenoh
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared.config import CsvList
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+class ZenohConfig(BaseSettings):
+    """How a process joins the Zenoh network (env ``HRC_ZENOH_*``, flags ``--zenoh-*``)."""
+
+    model_config = SettingsConfigDict(env_prefix="HRC_ZENOH_", extra="ignore")
+
+    mode: Literal["client", "peer", "router"] = Field("client", description="Zenoh mode")
+    connect: CsvList = Field(default_factory=lambda: [DEFAULT_ROUTER], description="endpoints to connect to")
+    listen: CsvList = Field(default_factory=list, description="endpoints to listen on (router: its port)")
+    lease_ms: int = Field(1000, ge=100, description="transport lease; keep-alive every lease/4")
+    multicast_scouting: bool = Field(False, description="UDP multicast discovery")
+    shm: bool = Field(False, description="shared memory transport")
+    user: str = Field("", description="usrpwd authentication user (empty: none)")
+    password: str = Field("", description="usrpwd authentication password")
+    config_file: str = Field("", description="optional Zenoh JSON5 config applied first")
+
+
+def build_config(cfg: ZenohConfig) -> zenoh.Config:
+    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+
+    def put(key: str, value: object) -> None:
+        conf.insert_json5(key, json.dumps(value))
+
+    put("mode", cfg.mode)
+    if cfg.mode == "router":
+        put("listen/endpoints", cfg.listen or [DEFAULT_ROUTER])
+        put("connect/endpoints", [e for e in cfg.connect if e not in (cfg.listen or [DEFAULT_ROUTER])])
+    else:
+        put("connect/endpoints", cfg.connect)
+        put("listen/endpoints", cfg.listen)
+        # -1: retry forever at start instead of failing when the router is not up yet.
+        put("connect/timeout_ms", -1)
+        put("connect/exit_on_failure", False)
+    put("connect/retry", {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2})
+    put("transport/link/tx/lease", cfg.lease_ms)
+    put("scouting/multicast/enabled", cfg.multicast_scouting)
+    put("transport/shared_memory/enabled", cfg.shm)
+    if cfg.user:
+        put("transport/auth/usrpwd/user", cfg.user)
+        put("transport/auth/usrpwd/password", cfg.password)
+    return conf
+
+
+def open_session(cfg: ZenohConfig) -> zenoh.Session:
+    """Open a session; log where it connects. Close it explicitly (finalisers can hang)."""
+    session = zenoh.open(build_config(cfg))
+    log.info("zenoh %s session %s; connect=%s listen=%s lease=%d ms",
+             cfg.mode, session.info.zid(), cfg.connect, cfg.listen, cfg.lease_ms)
+    return session
+
+
+def safety_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Publisher for safety messages: DROP (never throttles the producer), high priority, express."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+    )
+
+
+def bulk_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Publisher for camera frames: DROP and low priority (must never delay safety traffic)."""
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW
+    )

@@ -1,0 +1,282 @@
+"""Conformal sets against independent oracles: rank counting, binomial/Beta coverage bounds on
+exchangeable synthetic data, ISO 13855 closed form, brute-force capsule containment."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy import stats
+
+from services.motion import conformal as cf
+from shared import body
+from shared.capsules import point_segment_distance
+from shared.reachability import iso13855_radii
+
+K, J = 3, 4  # small synthetic windows (the guarantees do not depend on the size)
+
+
+def _random_spd(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    a = rng.normal(size=shape + (3, 3)) * rng.uniform(0.005, 0.05, size=shape + (1, 1))
+    return a @ np.swapaxes(a, -1, -2) + 1e-5 * np.eye(3)
+
+
+def _gaussian_windows(rng: np.random.Generator, n: int, k: int = K, j: int = J, rho: float = 0.0):
+    """Exchangeable windows: per-cell covariance C (random per window), residual ~ N(0, s_kj^2 C)
+    with a cell-specific miscalibration s_kj (so per-cell quantiles differ) and optional correlation
+    rho between the cells of a window. Returns (scores [n,k,j], covs, residuals)."""
+    covs = _random_spd(rng, (n, k, j))
+    scale = np.linspace(0.7, 1.6, k * j).reshape(k, j)
+    z_common = rng.normal(size=(n, 1, 1, 3))
+    z = math.sqrt(rho) * z_common + math.sqrt(1 - rho) * rng.normal(size=(n, k, j, 3))
+    d = scale[None, :, :, None] * (np.linalg.cholesky(covs) @ z[..., None])[..., 0]
+    return cf.scores_from_parts(np.linalg.norm(d, axis=-1), cf.lambda_max(covs)), covs, d
+
+
+def _coverage_band(n_cal: int, eps: float, n_test: int, tail: float) -> tuple[float, float]:
+    """Band for the test coverage of a split-conformal quantile: conditional coverage is
+    Beta(k, n + 1 - k) (continuous scores), plus binomial noise of n_test test units."""
+    k = cf.conformal_rank(n_cal, eps)
+    lo, hi = stats.beta.ppf([tail, 1 - tail], k, n_cal + 1 - k)
+    z = stats.norm.ppf(1 - tail)
+    return lo - z * math.sqrt(lo * (1 - lo) / n_test) - 1 / n_test, hi + z * math.sqrt(hi * (1 - hi) / n_test) + 1 / n_test
+
+
+# ----------------------------------------------------------------- order statistic
+
+
+@given(n=st.integers(1, 5000), eps=st.floats(1e-4, 0.5))
+@settings(max_examples=200, deadline=None)
+def test_rank_is_smallest_with_enough_mass(n: int, eps: float) -> None:
+    """Brute force: the rank is the smallest k with k/(n+1) >= 1 - eps (or it raises)."""
+    ks = [k for k in range(1, n + 1) if k / (n + 1) >= 1 - eps - 1e-12]
+    if not ks:
+        with pytest.raises(cf.CalibrationError):
+            cf.conformal_rank(n, eps)
+    else:
+        assert cf.conformal_rank(n, eps) == ks[0]
+
+
+def test_rank_float_edge_and_too_few() -> None:
+    assert cf.conformal_rank(99, 0.01) == 99  # (1-0.01)*100 is 99.00000000000001 in floats
+    with pytest.raises(cf.CalibrationError, match="too few"):
+        cf.conformal_rank(98, 0.01)
+    with pytest.raises(cf.CalibrationError):
+        cf.calibrate_per_cell(np.ones((50, K, J)), 0.01)
+
+
+def test_quantile_counts_ranks() -> None:
+    s = np.random.default_rng(0).permutation(np.arange(1.0, 201.0))
+    assert cf.conformal_quantile(s, 0.1) == math.ceil(0.9 * 201)  # 181st smallest of 1..200
+
+
+# ----------------------------------------------------------------- coverage properties
+
+
+@given(seed=st.integers(0, 2**31 - 1), eps=st.sampled_from([0.05, 0.1, 0.2]), n_cal=st.integers(200, 1500))
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_per_cell_coverage_matches_1_minus_eps(seed: int, eps: float, n_cal: int) -> None:
+    rng = np.random.default_rng(seed)
+    cal, _, _ = _gaussian_windows(rng, n_cal)
+    test, _, _ = _gaussian_windows(rng, 20000)
+    alpha = cf.calibrate_per_cell(cal, eps)
+    cov = (test <= alpha).mean(axis=0)  # [K, J]
+    lo, hi = _coverage_band(n_cal, eps, 20000, tail=1e-5 / (K * J))
+    assert (cov >= lo).all() and (cov <= hi).all(), (cov, lo, hi)
+
+
+@given(seed=st.integers(0, 2**31 - 1), eps=st.sampled_from([0.05, 0.1, 0.2]), n_cal=st.integers(200, 1500),
+       rho=st.sampled_from([0.0, 0.5, 0.9]))
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_max_score_joint_coverage_matches_1_minus_eps(seed: int, eps: float, n_cal: int, rho: float) -> None:
+    rng = np.random.default_rng(seed)
+    cal, _, _ = _gaussian_windows(rng, n_cal, rho=rho)
+    test, _, _ = _gaussian_windows(rng, 20000, rho=rho)
+    alpha = cf.calibrate_max_score(cal, eps)
+    joint = (test <= alpha).all(axis=(1, 2)).mean()
+    lo, hi = _coverage_band(n_cal, eps, 20000, tail=1e-5)
+    assert lo <= joint <= hi, (joint, lo, hi)
+
+
+@given(seed=st.integers(0, 2**31 - 1), eps=st.sampled_from([0.05, 0.1]))
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_weighted_max_score_is_valid_and_tighter(seed: int, eps: float) -> None:
+    """Weights from a disjoint split keep the joint guarantee and shrink the sets on
+    heterogeneous cells (the point of weighting)."""
+    rng = np.random.default_rng(seed)
+    fit, _, _ = _gaussian_windows(rng, 1000)
+    cal, _, _ = _gaussian_windows(rng, 1000)
+    test, _, _ = _gaussian_windows(rng, 20000)
+    w = cf.fit_max_score_weights(fit, level=1 - eps)
+    alpha_w = cf.calibrate_max_score(cal, eps, w)
+    alpha_1 = cf.calibrate_max_score(cal, eps)
+    lo, hi = _coverage_band(1000, eps, 20000, tail=1e-5)
+    assert lo <= (test <= alpha_w).all(axis=(1, 2)).mean() <= hi
+    assert alpha_w.mean() < alpha_1.mean()
+
+
+@given(seed=st.integers(0, 2**31 - 1), eps=st.sampled_from([0.05, 0.1, 0.2]))
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_pooled_average_cell_coverage(seed: int, eps: float) -> None:
+    """Pooled alpha: the mean fraction of covered cells per window is >= 1 - eps (in expectation)."""
+    rng = np.random.default_rng(seed)
+    n_cal = 1000
+    cal, _, _ = _gaussian_windows(rng, n_cal)
+    test, _, _ = _gaussian_windows(rng, 20000)
+    alpha = cf.calibrate_pooled(cal, eps)
+    frac = (test <= alpha).mean()
+    # Conditional coverage of a pooled quantile concentrates at least as well as a per-window one.
+    lo, hi = _coverage_band(n_cal, eps, 20000, tail=1e-5)
+    assert lo <= frac <= hi + 1 / n_cal, (frac, lo, hi)
+
+
+def test_marginal_calibrators_fail_joint_coverage() -> None:
+    """The per-window claim needs max-score: per-cell and pooled alpha cover whole windows far
+    less often than 1 - eps on independent cells (this test fails if max-score were not needed)."""
+    rng = np.random.default_rng(1)
+    eps = 0.05
+    cal, _, _ = _gaussian_windows(rng, 2000)
+    test, _, _ = _gaussian_windows(rng, 20000)
+    for alpha in (cf.calibrate_per_cell(cal, eps), cf.calibrate_pooled(cal, eps)):
+        assert (test <= alpha).all(axis=(1, 2)).mean() < 1 - 3 * eps
+    assert (test <= cf.calibrate_max_score(cal, eps)).all(axis=(1, 2)).mean() > 1 - 1.5 * eps
+
+
+def test_bonferroni_costs_more_than_max_score() -> None:
+    rng = np.random.default_rng(2)
+    eps = 0.1
+    cal, _, _ = _gaussian_windows(rng, 5000, rho=0.5)
+    bonf = cf.calibrate_per_cell(cal, eps / (K * J))
+    assert cf.calibrate_max_score(cal, eps).mean() < bonf.mean()
+
+
+# ----------------------------------------------------------------- scores, sets, invalid cells
+
+
+def test_score_is_the_ball_membership_and_below_mahalanobis() -> None:
+    rng = np.random.default_rng(3)
+    covs = _random_spd(rng, (2000,))
+    means = rng.normal(size=(2000, 3))
+    truth = means + rng.normal(size=(2000, 3)) * 0.05
+    a = cf.nonconformity_scores(truth, means, covs)
+    lam_brute = np.array([np.linalg.eigvals(c).real.max() for c in covs])
+    assert np.allclose(a, np.linalg.norm(truth - means, axis=-1) / np.sqrt(lam_brute))
+    assert (a <= cf.mahalanobis_scores(truth, means, covs) + 1e-12).all()
+    alpha = np.quantile(a, 0.7)
+    r = cf.radii_from_alpha(covs, np.asarray(alpha))
+    assert (cf.covered(truth, means, r) == (a <= alpha)).all()
+
+
+def test_invalid_cells_are_masked_not_scored() -> None:
+    rng = np.random.default_rng(4)
+    s, covs, d = _gaussian_windows(rng, 300)
+    covs[0, 0, 0] = np.nan
+    covs[1, 1, 1] = -np.eye(3)  # not PSD
+    covs[2, 2, 2] = 0.0  # degenerate: floored to 1 mm^2, finite score
+    lam = cf.lambda_max(covs)
+    assert np.isnan(lam[0, 0, 0]) and np.isnan(lam[1, 1, 1])
+    assert lam[2, 2, 2] == cf.COV_FLOOR_M2
+    sc = cf.scores_from_parts(np.linalg.norm(d, axis=-1), lam)
+    assert np.isnan(sc[0, 0, 0]) and np.isfinite(sc[2, 2, 2])
+    alpha = cf.calibrate_per_cell(sc, 0.1)
+    assert np.isfinite(alpha).all()
+    assert np.isnan(cf.radii_from_alpha(covs, alpha)[0, 0, 0])
+    assert not cf.covered(np.zeros(3), np.zeros(3), np.nan)
+
+
+def test_volume_metrics() -> None:
+    r = np.array([0.1, 0.3])
+    assert cf.volume_paper_m3(r) == pytest.approx(4 / 3 * math.pi * 0.2**3)
+    assert cf.volume_mean_m3(r) == pytest.approx(4 / 3 * math.pi * (0.1**3 + 0.3**3) / 2)
+
+
+# ----------------------------------------------------------------- ISO 13855 closed form
+
+
+def test_iso13855_sets_match_closed_form() -> None:
+    """r(t) = 5 mm + v t at t = 40..400 ms: the paper's 0.191 m^3 and the note's other figures."""
+    t = 0.04 * np.arange(1, 11)
+    r16 = iso13855_radii(t, np.full(13, 0.005), 1.6)
+    assert r16.shape == (10, 13)
+    assert np.allclose(r16, (0.005 + 1.6 * t)[:, None])
+    assert cf.volume_paper_m3(r16) == pytest.approx(4 / 3 * math.pi * 0.357**3, rel=1e-9)
+    assert round(cf.volume_paper_m3(r16), 4) == 0.1906
+    assert round(cf.volume_paper_m3(iso13855_radii(t, 0.0, 1.6)), 4) == 0.1827
+    assert round(cf.volume_mean_m3(iso13855_radii(t, 0.0, 1.6)), 3) == 0.342
+    r20 = iso13855_radii(t, 0.005, 2.0)
+    assert round(cf.volume_paper_m3(r20), 3) == 0.369
+    assert round(cf.volume_mean_m3(r20), 3) == 0.664
+
+
+# ----------------------------------------------------------------- body-part capsules
+
+
+def test_capsules_contain_every_point_between_joint_spheres() -> None:
+    """Brute force: for random joint spheres, points (1 - l) p_a + l p_b with p_a, p_b anywhere in
+    their spheres, plus half the part thickness around them, lie in the part's capsule (distance
+    to a densely sampled axis <= capsule radius)."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        centers = rng.normal(size=(13, 3)) * 0.4
+        radii = rng.uniform(0.0, 0.3, size=13)
+        a, b = body.part_segments(centers)
+        pr = body.part_radii(radii)
+        ia, ib = body.PART_JOINTS[:, 0], body.PART_JOINTS[:, 1]
+        n = 400
+        lam = rng.uniform(0, 1, size=(n, 1, 1))
+        lam[:2] = np.array([0.0, 1.0])[:, None, None]
+
+        def in_ball(idx: np.ndarray) -> np.ndarray:
+            u = rng.normal(size=(n, len(idx), 3))
+            u /= np.linalg.norm(u, axis=-1, keepdims=True)
+            rad = radii[idx] * rng.uniform(0, 1, size=(n, len(idx))) ** (1 / 3)
+            rad[: n // 4] = radii[idx]  # boundary points too
+            return centers[idx] + u * rad[..., None]
+
+        pts = (1 - lam) * in_ball(ia) + lam * in_ball(ib)
+        v = rng.normal(size=pts.shape)
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        pts = pts + v * body.PART_EXTRA[None, :, None]  # the part's surface around that point
+        s = np.linspace(0, 1, 2001)[:, None, None]
+        axis = (1 - s) * a[None] + s * b[None]  # [S, P, 3]
+        dist = np.linalg.norm(pts[:, None] - axis[None], axis=-1).min(axis=1)  # [n, P]
+        assert (dist <= pr[None] + 1e-3).all()
+        # The closed-form distance agrees with the dense oracle.
+        assert np.allclose(point_segment_distance(pts, a[None], b[None]), dist, atol=1e-3)
+
+
+# ----------------------------------------------------------------- artefact
+
+
+def _artefact(alpha: np.ndarray, model_sha: str = "0" * 64) -> cf.CalibrationArtefact:
+    return cf.make_artefact(
+        alpha, epsilon=0.01, calibrator="max_score", n_windows=1234, n_sequences=56, dt_s=0.04,
+        data={"split": "S11", "subjects": ["S11"], "protocol": "deployment"}, protocol="deployment",
+        model_id="test", model_sha256=model_sha,
+    )
+
+
+def test_artefact_round_trip_and_tamper(tmp_path) -> None:
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"weights")
+    alpha = np.full((10, 13), 2.5)
+    art = _artefact(alpha, cf.file_sha256(model))
+    path = cf.save_calibration(art, tmp_path / "cal.json")
+    back = cf.load_calibration(path, model_path=model)
+    assert back == art and back.id.startswith("cal-") and len(back.sha256) == 64
+    covs = np.broadcast_to(np.eye(3) * 0.01, (10, 13, 3, 3))
+    assert np.allclose(cf.conformal_radii(covs, back), 0.25)
+    with pytest.raises(ValueError, match="does not match"):
+        cf.conformal_radii(covs[:5], back)
+    doc = json.loads(path.read_text())
+    doc["alpha"][0][0] = 1.0
+    path.write_text(json.dumps(doc))
+    with pytest.raises(cf.CalibrationError, match="sha256"):
+        cf.load_calibration(path)
+    model.write_bytes(b"other weights")
+    cf.save_calibration(art, path)
+    with pytest.raises(cf.CalibrationError, match="recalibrate"):
+        cf.load_calibration(path, model_path=model)

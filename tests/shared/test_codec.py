@@ -1,0 +1,126 @@
+"""Codec round trips and rejection of bad payloads (every reason maps onto one WireError)."""
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from shared.codec import _to_wire, decode, decode_array, encode, encode_array
+from shared.errors import WireError
+from shared.messages import MotionPrediction, Occupancy, Pose3D, ShieldCommand
+from shared.body import PART_JOINTS, PART_NAMES
+
+
+def pose(**kw):
+    base = dict(seq=1, stamp=time.time(), human="h0", joints=np.random.default_rng(0).normal(size=(13, 3)),
+                covs=np.tile(np.eye(3) * 1e-4, (13, 1, 1)), ood=False, source="simulated")
+    base.update(kw)
+    return Pose3D(**base)
+
+
+@pytest.mark.parametrize("dtype", ["<f4", "<f8", "|u1", "<i4", "<i8", "|b1"])
+def test_array_round_trip(dtype):
+    a = (np.arange(24).reshape(2, 3, 4) % 2).astype(dtype)
+    b = decode_array(encode_array(a))
+    assert b.dtype == a.dtype and b.shape == a.shape and np.array_equal(a, b)
+
+
+def test_big_endian_is_sent_little_endian():
+    a = np.arange(5, dtype=">f8")
+    m = encode_array(a)
+    assert m["dtype"] == "<f8" and np.array_equal(decode_array(m), a)
+
+
+def test_object_arrays_never_travel():
+    with pytest.raises(WireError):
+        encode_array(np.array([object()], dtype=object))
+    with pytest.raises(WireError) as e:
+        decode_array({"dtype": "|O", "shape": [1], "data": b"\x00" * 8})
+    assert e.value.reason == "malformed"
+
+
+def test_pose_round_trip_is_exact():
+    p = pose()
+    q = decode(Pose3D, encode(p))
+    assert np.array_equal(p.joints, q.joints) and np.array_equal(p.covs, q.covs)
+    assert q.seq == p.seq and q.stamp == p.stamp and q.v == 1
+
+
+def _tamper(msg, **fields):
+    d = _to_wire(msg)
+    d.update(fields)
+    return msgpack.packb(d, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    "payload_fn,reason",
+    [
+        (lambda: b"\xc1garbage", "malformed"),
+        (lambda: msgpack.packb([1, 2, 3]), "malformed"),
+        (lambda: _tamper(pose(), v=2), "version"),
+        (lambda: _tamper(pose(), joints=encode_array(np.zeros((12, 3)))), "shape"),
+        (lambda: _tamper(pose(), joints=encode_array(np.full((13, 3), np.nan))), "nonfinite"),
+        (lambda: _tamper(pose(), covs=encode_array(np.tile(-np.eye(3), (13, 1, 1)))), "not_psd"),
+        (lambda: _tamper(pose(), covs=encode_array(np.tile(np.array([[1, 2, 0], [0, 1, 0], [0, 0, 1.0]]), (13, 1, 1)))), "not_psd"),
+        (lambda: _tamper(pose(), stamp=time.time() + 60), "stamp"),
+        (lambda: _tamper(pose(), stamp=12.0), "stamp"),
+        (lambda: _tamper(pose(), stamp=float("nan")), "stamp"),
+        (lambda: _tamper(pose(), extra_field=1), "schema"),
+        (lambda: _tamper(pose(), joints={"dtype": "<f8", "shape": [13, 3], "data": b"123"}), "malformed"),
+    ],
+)
+def test_bad_payloads_raise_one_typed_error(payload_fn, reason):
+    with pytest.raises(WireError) as e:
+        decode(Pose3D, payload_fn())
+    assert e.value.reason == reason
+
+
+def test_missing_person_pose_needs_ood():
+    assert decode(Pose3D, encode(pose(joints=None, covs=None, ood=True))).joints is None
+    with pytest.raises(WireError):
+        decode(Pose3D, _tamper(pose(), joints=None, covs=None))
+
+
+def occupancy(**kw):
+    s, j, p = 11, 13, len(PART_NAMES)
+    base = dict(seq=0, stamp=time.time(), human="h0", mode="iso13855", model_id="cv", v_max=1.6,
+                t_offsets=np.arange(s) * 0.04, centers=np.zeros((s, j, 3)), radii=np.full((s, j), 0.1),
+                valid=np.ones(s, bool), parts=PART_NAMES, part_joints=PART_JOINTS, part_radii=np.full((s, p), 0.2))
+    base.update(kw)
+    return Occupancy(**base)
+
+
+def test_occupancy_round_trip_and_checks():
+    o = occupancy()
+    q = decode(Occupancy, encode(o))
+    assert q.valid.dtype == bool and q.part_joints.dtype == np.int64 and np.array_equal(q.radii, o.radii)
+    for bad, reason in [
+        (dict(t_offsets=encode_array(np.arange(11)[::-1] * 0.04)), "schema"),
+        (dict(radii=encode_array(np.full((11, 13), -0.1))), "schema"),
+        (dict(radii=encode_array(np.full((10, 13), 0.1))), "shape"),
+        (dict(mode="guess"), "schema"),
+    ]:
+        with pytest.raises(WireError) as e:
+            decode(Occupancy, _tamper(o, **bad))
+        assert e.value.reason == reason
+
+
+def test_prediction_shapes_consistent():
+    kp = 10
+    m = MotionPrediction(seq=0, stamp=time.time(), human="h0", dt=0.04, means=np.zeros((kp, 13, 3)),
+                         covs=np.tile(np.eye(3), (kp, 13, 1, 1)), valid=np.ones(kp, bool), accepted=True,
+                         pose_valid=True, motion_ood=False, predictor="cv")
+    decode(MotionPrediction, encode(m))
+    with pytest.raises(WireError) as e:
+        decode(MotionPrediction, _tamper(m, valid=encode_array(np.ones(9, bool))))
+    assert e.value.reason == "shape"
+
+
+def test_shield_command_state_consistency():
+    c = ShieldCommand(seq=0, stamp=time.time(), robot="r0", state="STOP", speed_override=0.0, reason="stale",
+                      valid_until=time.time() + 0.1, plan_t=np.zeros(0), plan_q=np.zeros((0, 7)))
+    assert decode(ShieldCommand, encode(c)).state == "STOP"
+    with pytest.raises(WireError):
+        decode(ShieldCommand, _tamper(c, speed_override=0.5))

@@ -1,0 +1,82 @@
+"""Watchdog, liveliness, reachability and config precedence."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from shared.body import PART_EXTRA, part_radii, part_segments
+from shared.liveliness import AliveWatcher, declare_alive
+from shared.reachability import grow_radius_at, interval_cover, iso13855_radii
+from shared.watchdog import Watchdog
+from shared.zenoh_session import ZenohConfig
+
+
+def test_watchdog_expiry():
+    w = Watchdog(0.06)
+    assert w.expired("a", now=0.0)
+    w.feed("a", now=1.0)
+    assert not w.expired("a", now=1.05) and w.expired("a", now=1.07)
+
+
+def test_iso_radius_closed_form():
+    t = np.arange(11) * 0.04
+    r = iso13855_radii(t, np.array([0.05, 0.1]), 1.6)
+    assert r.shape == (11, 2) and np.allclose(r[:, 1], 0.1 + 1.6 * t)
+
+
+def test_time_continuous_extension():
+    t = np.arange(4) * 0.04
+    radii = np.array([[0.1], [0.2], [0.3], [0.4]])
+    valid = np.array([True, True, False, True])
+    # between steps 1 and 2 the set of step 1 grows at v_max
+    assert np.allclose(grow_radius_at(0.05, t, radii, valid, 2.0), 0.2 + 0.01 * 2.0)
+    # step 2 invalid: step 1 grows through it
+    assert np.allclose(grow_radius_at(0.1, t, radii, valid, 2.0), 0.2 + 0.06 * 2.0)
+    c, r = interval_cover(0.04, 0.06, t, np.zeros((4, 1, 3)), radii, valid, 2.0)
+    assert np.allclose(r, 0.2 + 0.02 * 2.0)
+    assert grow_radius_at(0.0, t, radii, np.zeros(4, bool), 2.0) is None
+
+
+def test_body_part_capsules_contain_segment_balls():
+    rng = np.random.default_rng(1)
+    r = rng.uniform(0.01, 0.3, size=13)
+    pr = part_radii(r)
+    a, b = part_segments(rng.normal(size=(13, 3)))
+    assert pr.shape == PART_EXTRA.shape and a.shape == b.shape == (len(PART_EXTRA), 3)
+    from shared.body import PART_JOINTS
+    assert (pr >= np.maximum(r[PART_JOINTS[:, 0]], r[PART_JOINTS[:, 1]])).all()
+
+
+def test_env_then_flags(monkeypatch):
+    from shared.service import parse
+    from pydantic_settings import BaseSettings, SettingsConfigDict
+
+    class Demo(BaseSettings):
+        model_config = SettingsConfigDict(env_prefix="HRC_DEMO_")
+        rate_hz: float = 25.0
+        name: str = "x"
+
+    monkeypatch.setenv("HRC_DEMO_RATE_HZ", "10")
+    monkeypatch.setenv("HRC_DEMO_NAME", "env")
+    monkeypatch.setenv("HRC_ZENOH_CONNECT", "tcp/zenoh:7447")
+    s, z, _ = parse("demo", Demo, ["--name", "cli"])
+    assert s.rate_hz == 10.0 and s.name == "cli" and z.connect == ["tcp/zenoh:7447"]
+    with pytest.raises(Exception):
+        ZenohConfig(lease_ms=5)
+
+
+def test_liveliness_drop_seen(client_factory):
+    a, b = client_factory(), client_factory()
+    w = AliveWatcher(b)
+    tok = declare_alive(a, "motion", "t1")
+    deadline = time.time() + 3
+    while "motion/t1" not in w.alive() and time.time() < deadline:
+        time.sleep(0.01)
+    assert w.service_alive("motion")
+    tok.undeclare()
+    deadline = time.time() + 3
+    while w.service_alive("motion") and time.time() < deadline:
+        time.sleep(0.01)
+    assert not w.service_alive("motion")
