@@ -17,7 +17,15 @@ services:
   zenoh:
     image: eclipse/zenoh:1.10.2
     command: ["--no-multicast-scouting", "-l", "tcp/0.0.0.0:7447", "--rest-http-port", "8000",
-              "--cfg", "transport/link/tx/lease:1000"]
+              "--cfg", "transport/link/tx/lease:1000",
+              # deploy/zenoh/router.json5: usrpwd authentication + access control (who may put where).
+              "-c", "/etc/zenoh/router.json5"]
+    volumes:
+      # Run `python deploy/gen_credentials.py` first: it writes deploy/secrets/ (never committed).
+      - {type: bind, source: ./deploy/zenoh/router.json5, target: /etc/zenoh/router.json5, read_only: true,
+         bind: {create_host_path: false}}
+      - {type: bind, source: ./deploy/secrets/credentials.txt, target: /etc/zenoh/credentials.txt, read_only: true,
+         bind: {create_host_path: false}}
     ports:
       - "7447:7447"
     restart: unless-stopped
@@ -31,8 +39,19 @@ services:
     <<: *service
     build: {context: ., dockerfile: services/camera/Dockerfile}
     image: hrc/camera:latest
+    # Identity for the router's access control; the password comes from the generated env file.
+    env_file:
+      - {path: deploy/secrets/camera.env, required: false}
+    healthcheck:
+      # Healthy = this container's liveliness token is on the router (shared/healthcheck.py).
+      test: ["CMD", "python", "-m", "shared.healthcheck", "--service", "camera"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
     environment:
       <<: *env
+      HRC_ZENOH_USER: camera
       HRC_CAMERA_BACKEND: sim          # sim | devices | files
       HRC_CAMERA_RATE_HZ: "25"
 
@@ -40,21 +59,54 @@ services:
     <<: *service
     build: {context: ., dockerfile: services/pose2d/Dockerfile}
     image: hrc/pose2d:latest
+    # Identity for the router's access control; the password comes from the generated env file.
+    env_file:
+      - {path: deploy/secrets/pose2d.env, required: false}
+    healthcheck:
+      # Healthy = this container's liveliness token is on the router (shared/healthcheck.py).
+      test: ["CMD", "python", "-m", "shared.healthcheck", "--service", "pose2d"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
     environment:
       <<: *env
+      HRC_ZENOH_USER: pose2d
       HRC_POSE2D_BACKEND: sim          # sim (simulated detector on simulator truth)
 
   motion:
     <<: *service
     build: {context: ., dockerfile: services/motion/Dockerfile}
     image: hrc/motion:latest
+    # Identity for the router's access control; the password comes from the generated env file.
+    env_file:
+      - {path: deploy/secrets/motion.env, required: false}
+    healthcheck:
+      # Healthy = this container's liveliness token is on the router (shared/healthcheck.py).
+      test: ["CMD", "python", "-m", "shared.healthcheck", "--service", "motion"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
     environment:
       <<: *env
+      HRC_ZENOH_USER: motion
       HRC_MOTION_V_MAX: "1.6"
 
   shield:
     <<: *service
     build: {context: ., dockerfile: services/shield/Dockerfile}
     image: hrc/shield:latest
+    # Identity for the router's access control; the password comes from the generated env file.
+    env_file:
+      - {path: deploy/secrets/shield.env, required: false}
+    healthcheck:
+      # Healthy = this container's liveliness token is on the router (shared/healthcheck.py).
+      test: ["CMD", "python", "-m", "shared.healthcheck", "--service", "shield"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
     environment:
       <<: *env
+      HRC_ZENOH_USER: shield

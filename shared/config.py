@@ -40,7 +40,7 @@ def add_flags(parser: argparse.ArgumentParser, cls: type[BaseSettings], prefix: 
     for name, field in cls.model_fields.items():
         ann = field.annotation
         origin = typing.get_origin(ann)
-        help_ = (field.description or "") + f" (default: {field.default!r})"
+        help_ = ((field.description or "") + f" (default: {field.default!r})").replace("%", "%%")
         if ann is bool:
             group.add_argument(_flag(name, prefix), dest=prefix + name, default=None,
                                type=lambda s: s.lower() in ("1", "true", "yes", "on"), help=help_)

@@ -1,6 +1,78 @@
-"""Motion *service* settings (MotionSettings, env HRC_MOTION_*) live here.
+"""Motion *service* settings (MotionSettings, env ``HRC_MOTION_<FIELD>``, flags ``--field-name``).
 
-NOTE for developers: the learned model's architecture config moved to
+NOTE for developers: the learned model's architecture config lives in
 services/motion/model_config.py (MotionModelConfig); this file is the service's runtime config.
 """
-from services.motion.model_config import MotionModelConfig  # noqa: F401  (transitional re-export)
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared.config import CsvList
+from shared.reachability import ISO13855_WALKING_SPEED
+
+
+class MotionSettings(BaseSettings):
+    """Motion service: Algorithm 1 per person, predictor, ISO 13855 / conformal occupancy.
+
+    Defaults reproduce the paper (K_I = 50, K_P = 10 at 25 Hz, N_req = 3, v_max = 1.6 m/s, ISO
+    13855 walking speed); deployments should set v_max = 2.0 m/s (hand/arm speed,
+    docs/notes/conformal_sets.md §3)."""
+
+    model_config = SettingsConfigDict(env_prefix="HRC_MOTION_", extra="ignore")
+
+    humans: CsvList = Field(default_factory=lambda: ["*"],
+                            description="human ids to track; '*' = every id seen on hrc/pose/*/pose3d")
+    k_in: int = Field(50, ge=2, description="K_I: pose buffer length (frames)")
+    k_pred: int = Field(10, ge=1, description="K_P: predicted steps (frames)")
+    rate_hz: float = Field(25.0, gt=0.0, le=1000.0, description="camera / pose3d rate f_cam (Hz)")
+    n_req: int = Field(3, ge=1, description="N_req: consecutive valid poses needed to accept a prediction")
+    watchdog_periods: float = Field(1.5, ge=1.05, le=10.0,
+                                    description="no pose3d for this many periods = OOD tick (then every period)")
+    v_max: float = Field(ISO13855_WALKING_SPEED, gt=0.0,
+                         description="human speed bound (m/s): 1.6 paper (ISO 13855), 2.0 deployment")
+    mode: Literal["iso13855", "conformal"] = Field("iso13855", description="occupancy set construction")
+    predictor: str = Field("constant_velocity",
+                           description="'constant_velocity', 'learned' or 'package.module:factory'")
+    model_path: str = Field("", description="learned predictor checkpoint (empty: its default)")
+    calibration_path: str = Field("", description="conformal calibration artefact (mode=conformal)")
+    cv_window: int = Field(2, ge=2, description="constant velocity: poses in the least-squares window")
+    cv_accel_psd: float = Field(0.5, ge=0.0,
+                                description="constant velocity: white-acceleration PSD q (m^2/s^3)")
+    meas_chi2_level: float = Field(0.99, gt=0.0, lt=1.0,
+                                   description="measurement radius sqrt(chi2_3(level) lambda_max(cov))")
+    meas_radius_min_m: float = Field(0.005, ge=0.0, description="floor of the measurement radius (m)")
+    max_joint_var_m2: float = Field(1.0, gt=0.0,
+                                    description="a pose with a joint variance above this is OOD (m^2)")
+    max_pose_age_s: float = Field(0.2, gt=0.0, description="pose3d older than this (capture stamp) = stale")
+    max_anchor_age_s: float = Field(1.0, gt=0.0,
+                                    description="ISO sets anchored on an older valid pose are invalid (s)")
+    slu: str = Field("", description="SLU_mot scorer 'package.module:factory' (empty: none, always ID)")
+    tau_mot: float = Field(math.inf, description="SLU_mot threshold tau_mot (score <= tau is ID)")
+    queue: int = Field(64, ge=1, description="pose3d inbox queue length")
+    stats_every_s: float = Field(5.0, gt=0.0, description="log rates and latency this often (s)")
+
+    @model_validator(mode="after")
+    def _check(self) -> "MotionSettings":
+        if self.n_req > self.k_in:
+            raise ValueError(f"n_req={self.n_req} must be <= k_in={self.k_in}")
+        if self.cv_window > self.k_in:
+            raise ValueError(f"cv_window={self.cv_window} must be <= k_in={self.k_in}")
+        if self.mode == "conformal" and not self.calibration_path:
+            raise ValueError("mode=conformal needs calibration_path (a conformal calibration artefact)")
+        if not self.humans:
+            raise ValueError("humans must name at least one id or '*'")
+        if self.slu and not math.isfinite(self.tau_mot):
+            raise ValueError(f"slu={self.slu!r} needs a calibrated finite tau_mot (got {self.tau_mot})")
+        return self
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def watchdog_s(self) -> float:
+        return self.watchdog_periods / self.rate_hz

@@ -10,6 +10,9 @@ it inherits whatever guarantee alpha was calibrated for:
   disjoint split or all ones); P(all cells of a window covered) >= 1 - eps. This is what a shield
   checking a whole plan against every joint and step needs (the union bound on per-cell sets is
   vacuous at 130 cells).
+- ``*_binned``: the same with Mondrian bins of the predicted lambda_max (equal-mass edges from the
+  calibration data), so the guarantee holds within each bin and survives a test population that is
+  more often uncertain than the calibration one. The radius stays a function of C alone.
 
 All quantiles carry the finite-sample correction: the ceil((1 - eps)(n + 1))-th smallest of n
 exchangeable scores. Too few scores for the level is an error, never an infinite or silently
@@ -24,7 +27,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from shared.joints import JOINT_NAMES
 
@@ -32,7 +35,7 @@ COV_FLOOR_M2 = 1e-6  # (1 mm)^2: lambda_max below this is floored, so A stays fi
 SCORE_NAME = "A = ||d||_2 / sqrt(lambda_max(C))"
 ARTEFACT_VERSION = 1
 
-CalibratorKind = Literal["per_cell", "pooled", "max_score"]
+CalibratorKind = Literal["per_cell", "pooled", "max_score", "per_cell_binned", "max_score_binned"]
 
 
 class CalibrationError(ValueError):
@@ -179,14 +182,80 @@ def calibrate(scores: np.ndarray, eps: float, kind: CalibratorKind, weights: np.
     raise ValueError(f"unknown calibrator kind {kind!r}")
 
 
+# --------------------------------------------------------------------------- Mondrian bins of lambda_max
+
+
+def lambda_bin_edges(lam: np.ndarray, n_bins: int) -> np.ndarray:
+    """Equal-mass bin edges of lambda_max per cell: lam [N, K, J] -> edges [K, J, n_bins - 1]."""
+    if n_bins < 1:
+        raise ValueError("n_bins must be >= 1")
+    q = np.arange(1, n_bins) / n_bins
+    edges = np.moveaxis(np.nanquantile(np.asarray(lam, dtype=np.float64), q, axis=0), 0, -1)
+    if n_bins > 1 and (np.diff(edges, axis=-1) <= 0).any():
+        raise CalibrationError("lambda_max does not vary enough for equal-mass bins: use fewer bins")
+    return edges
+
+
+def lambda_bins(lam: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Bin index of each cell ([..., K, J] -> int [..., K, J]) for edges [K, J, B - 1]."""
+    lam = np.asarray(lam, dtype=np.float64)
+    e = np.asarray(edges, dtype=np.float64)
+    return (lam[..., None] > e).sum(-1)
+
+
+def _by_bin(scores: np.ndarray, bins: np.ndarray, n_bins: int) -> list[np.ndarray]:
+    """Scores [N, K, J] -> per bin b a copy with every cell outside bin b masked (NaN)."""
+    return [np.where(bins == b, scores, np.nan) for b in range(n_bins)]
+
+
+def calibrate_per_cell_binned(scores: np.ndarray, lam: np.ndarray, eps: float, edges: np.ndarray) -> np.ndarray:
+    """Mondrian per (k, j, lambda_max bin): alpha [K, J, B]. Coverage >= 1 - eps within every bin, so
+    per cell for any mixture of bins (robust to a shift in how often the model is uncertain)."""
+    s = _check_scores(scores)
+    n_bins = np.asarray(edges).shape[-1] + 1
+    parts = _by_bin(s, lambda_bins(lam, edges), n_bins)
+    return np.stack([calibrate_per_cell(p, eps) for p in parts], -1)
+
+
+def fit_max_score_weights_binned(scores: np.ndarray, lam: np.ndarray, edges: np.ndarray, level: float = 0.99) -> np.ndarray:
+    """Binned normalisers w [K, J, B] (quantile per cell and bin, max 1); fit on a disjoint split."""
+    s = _check_scores(scores)
+    n_bins = np.asarray(edges).shape[-1] + 1
+    w = np.stack([fit_max_score_weights(p, level) for p in _by_bin(s, lambda_bins(lam, edges), n_bins)], -1)
+    return w / w.max()
+
+
+def select_alpha(alpha: np.ndarray, lam: np.ndarray, edges: np.ndarray | None) -> np.ndarray:
+    """alpha [K, J] or [K, J, B] and lambda_max [..., K, J] -> the alpha of each cell [..., K, J]."""
+    a = np.asarray(alpha, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    if edges is None:
+        return np.broadcast_to(a, lam.shape)
+    b = np.minimum(lambda_bins(np.where(np.isfinite(lam), lam, 0.0), edges), a.shape[-1] - 1)
+    kj = np.indices(a.shape[:2])
+    return a[kj[0], kj[1], b]
+
+
+def calibrate_max_score_binned(
+    scores: np.ndarray, lam: np.ndarray, eps: float, weights: np.ndarray, edges: np.ndarray
+) -> np.ndarray:
+    """Max-score with per-(k, j, bin) weights: alpha [K, J, B] = alpha* w; joint guarantee as before
+    (w is a fixed function of the cell and its predicted lambda_max)."""
+    s = _check_scores(scores)
+    z = s / select_alpha(weights, lam, edges)
+    return conformal_quantile(window_max_scores(z), eps) * np.asarray(weights, dtype=np.float64)
+
+
 # --------------------------------------------------------------------------- sets
 
 
-def radii_from_alpha(covs: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """r = alpha * sqrt(lambda_max(C)); covs [..., K, J, 3, 3], alpha [K, J] -> [..., K, J].
+def radii_from_alpha(covs: np.ndarray, alpha: np.ndarray, edges: np.ndarray | None = None) -> np.ndarray:
+    """r = alpha * sqrt(lambda_max(C)); covs [..., K, J, 3, 3], alpha [K, J] (or [K, J, B] with
+    lambda_max bin edges [K, J, B - 1]) -> [..., K, J].
 
     NaN where C is invalid: the caller must treat that cell as having no set (fallback)."""
-    return np.asarray(alpha, dtype=np.float64) * np.sqrt(lambda_max(covs))
+    lam = lambda_max(covs)
+    return select_alpha(alpha, lam, edges) * np.sqrt(lam)
 
 
 def covered(truth: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -223,8 +292,9 @@ class CalibrationArtefact(BaseModel):
     epsilon: float = Field(gt=0.0, lt=1.0)
     calibrator: CalibratorKind
     score: str = SCORE_NAME
-    alpha: list[list[float]]  # [K, J]
-    weights: list[list[float]] | None = None  # max-score normalisers (alpha = alpha* w)
+    alpha: list  # [K, J], or [K, J, B] with lambda_edges
+    weights: list | None = None  # max-score normalisers (alpha = alpha* w), same shape as alpha
+    lambda_edges: list | None = None  # [K, J, B - 1] lambda_max bin edges (m^2) of Mondrian bins
     n_windows: int = Field(ge=1)
     n_sequences: int = Field(ge=1)
     k_pred: int = Field(ge=1)
@@ -240,14 +310,27 @@ class CalibrationArtefact(BaseModel):
 
     @field_validator("alpha")
     @classmethod
-    def _alpha_ok(cls, v: list[list[float]]) -> list[list[float]]:
+    def _alpha_ok(cls, v: list) -> list:
         a = np.asarray(v, dtype=np.float64)
-        if a.ndim != 2 or not (np.isfinite(a).all() and (a > 0).all()):
-            raise ValueError("alpha must be a finite positive [K, J] array")
+        if a.ndim not in (2, 3) or not (np.isfinite(a).all() and (a > 0).all()):
+            raise ValueError("alpha must be a finite positive [K, J] or [K, J, B] array")
         return v
 
+    @model_validator(mode="after")
+    def _bins_ok(self) -> "CalibrationArtefact":
+        a = self.alpha_array()
+        if (a.ndim == 3) != (self.lambda_edges is not None):
+            raise ValueError("a binned alpha [K, J, B] needs lambda_edges [K, J, B - 1] and vice versa")
+        if self.lambda_edges is not None and np.asarray(self.lambda_edges).shape != a.shape[:2] + (a.shape[2] - 1,):
+            raise ValueError("lambda_edges must be [K, J, B - 1]")
+        return self
+
     def alpha_array(self) -> np.ndarray:
+        """[K, J] or [K, J, B]; axis 0 is the horizon step (K_P = shape[0])."""
         return np.asarray(self.alpha, dtype=np.float64)
+
+    def edges_array(self) -> np.ndarray | None:
+        return None if self.lambda_edges is None else np.asarray(self.lambda_edges, dtype=np.float64)
 
     def content_sha256(self) -> str:
         body = self.model_dump(exclude={"id", "sha256"})
@@ -261,15 +344,16 @@ class CalibrationArtefact(BaseModel):
 def make_artefact(
     alpha: np.ndarray, *, epsilon: float, calibrator: CalibratorKind, n_windows: int, n_sequences: int,
     dt_s: float, data: dict[str, str | int | float | list[str]], protocol: str, model_id: str,
-    model_sha256: str, weights: np.ndarray | None = None,
+    model_sha256: str, weights: np.ndarray | None = None, lambda_edges: np.ndarray | None = None,
 ) -> CalibrationArtefact:
-    """Build and seal an artefact (alpha [K, J])."""
+    """Build and seal an artefact (alpha [K, J], or [K, J, B] with lambda_edges [K, J, B - 1])."""
     a = np.asarray(alpha, dtype=np.float64)
     if a.shape[1] != len(JOINT_NAMES):
         raise ValueError(f"alpha must have {len(JOINT_NAMES)} joints, got shape {a.shape}")
     return CalibrationArtefact(
         epsilon=epsilon, calibrator=calibrator, alpha=a.tolist(),
         weights=None if weights is None else np.asarray(weights, dtype=np.float64).tolist(),
+        lambda_edges=None if lambda_edges is None else np.asarray(lambda_edges, dtype=np.float64).tolist(),
         n_windows=n_windows, n_sequences=n_sequences, k_pred=a.shape[0], dt_s=dt_s, data=data,
         protocol=protocol, model_id=model_id, model_sha256=model_sha256,
     ).sealed()
@@ -315,6 +399,6 @@ def conformal_radii(covs: np.ndarray, artefact: CalibrationArtefact) -> np.ndarr
     NaN marks a cell without a valid covariance: publish it as invalid / fall back to ISO 13855."""
     c = np.asarray(covs, dtype=np.float64)
     alpha = artefact.alpha_array()
-    if c.shape[-4:-2] != alpha.shape or c.shape[-2:] != (3, 3):
-        raise ValueError(f"covs shape {c.shape} does not match calibration [K, J] = {alpha.shape}")
-    return radii_from_alpha(c, alpha)
+    if c.shape[-4:-2] != alpha.shape[:2] or c.shape[-2:] != (3, 3):
+        raise ValueError(f"covs shape {c.shape} does not match calibration [K, J] = {alpha.shape[:2]}")
+    return radii_from_alpha(c, alpha, artefact.edges_array())

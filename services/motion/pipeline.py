@@ -39,6 +39,7 @@ class StepResult:
     motion_ood: bool  # s_mot > tau_mot (only meaningful when predicted)
     score: float | None  # s_mot; None when SLU_mot did not run or there is none
     prediction_finite: bool  # f_mot returned finite means and covariances
+    m_age: int  # ticks since M was last accepted: M[k] is the (k + 1 + m_age)-step prediction made then
     means: np.ndarray  # [K_P, J, 3]
     covs: np.ndarray  # [K_P, J, 3, 3]
 
@@ -77,6 +78,7 @@ class Algorithm1:
         self.v = np.zeros(self.k_in, dtype=bool)  # line 1: v <- 0_{K_I}
         self.m_mean = np.full((self.k_pred, j, 3), np.nan)  # line 1: M <- NaN
         self.m_cov = np.full((self.k_pred, j, 3, 3), np.nan)
+        self.m_age = 0
 
     # ------------------------------------------------------------------ state views
     @property
@@ -125,11 +127,13 @@ class Algorithm1:
         accepted = (not motion_ood) and last_valid and finite  # line 14
         if accepted:
             self.m_mean, self.m_cov = means.copy(), pcovs.copy()  # line 15
+            self.m_age = 0
         else:  # line 17: continue on the prior prediction
             self.m_mean[:-1] = self.m_mean[1:]
             self.m_cov[:-1] = self.m_cov[1:]
             self.m_mean[-1] = np.nan
             self.m_cov[-1] = np.nan
+            self.m_age += 1
         return self._result(valid, predicted=True, accepted=accepted, ood=motion_ood, score=score, finite=finite)
 
     # ------------------------------------------------------------------ helpers
@@ -161,5 +165,5 @@ class Algorithm1:
     def _result(self, valid: bool, *, predicted: bool, accepted: bool, ood: bool, score: float | None,
                 finite: bool) -> StepResult:
         return StepResult(pose_valid=valid, predicted=predicted, accepted=accepted, motion_ood=ood,
-                          score=score, prediction_finite=finite,
+                          score=score, prediction_finite=finite, m_age=self.m_age,
                           means=self.m_mean.copy(), covs=self.m_cov.copy())

@@ -6,13 +6,19 @@ All arrays are float32 metres [T, J, 3].
 """
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
-from shared.h36m import JOINTS_13, JOINTS_22, literature_positions, load_subject, world_positions
+from shared.h36m import (
+    JOINTS_13, JOINTS_22, literature_positions, load_subject, resolve_data_dir, world_positions,
+)
+
+log = logging.getLogger(__name__)
 
 Protocol = Literal["literature", "deployment"]
 
@@ -39,6 +45,40 @@ def protocol_joints(protocol: Protocol) -> tuple[int, ...]:
     return JOINTS_22 if protocol == "literature" else JOINTS_13
 
 
+_CACHE_VERSION = 1
+_CACHE_DIR = Path(__file__).resolve().parents[2] / "runs" / "cache"
+
+
+def _subject_positions(
+    subject: str, protocol: Protocol, data_dir: str | os.PathLike[str] | None
+) -> dict[str, np.ndarray]:
+    """{key: [T50, J, 3] float32 m} for one subject, cached under runs/cache (git-ignored).
+
+    The world restore integrates 50 fps root increments in Python (≈ 10 s per subject);
+    the cache is keyed by the source file's size and mtime and a code version.
+    """
+    src = resolve_data_dir(data_dir) / f"{subject}.npz"
+    stat = src.stat()
+    tag = f"v{_CACHE_VERSION}_{protocol}_{subject}_{stat.st_size}_{int(stat.st_mtime)}"
+    path = _CACHE_DIR / f"{tag}.npz"
+    if path.is_file():
+        with np.load(path) as npz:
+            return {k: npz[k] for k in npz.files}
+    joints = list(protocol_joints(protocol))
+    out = {
+        key: (full_positions_mm(raw, protocol)[:, joints] / 1000.0).astype(np.float32)
+        for key, raw in load_subject(subject, data_dir).items()
+    }
+    try:
+        _CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **out)
+        tmp.replace(path)
+    except OSError as exc:  # read-only checkout: work without the cache
+        log.warning("cannot write cache %s: %s", path, exc)
+    return out
+
+
 def load_sequences(
     subjects: tuple[str, ...] | list[str],
     protocol: Protocol,
@@ -46,12 +86,10 @@ def load_sequences(
     data_dir: str | os.PathLike[str] | None = None,
 ) -> list[Sequence]:
     """Every sequence of the subjects, downsampled 50 -> 25 fps at each phase."""
-    joints = list(protocol_joints(protocol))
     out: list[Sequence] = []
     for subject in subjects:
-        for key, raw in sorted(load_subject(subject, data_dir).items()):
+        for key, pos in sorted(_subject_positions(subject, protocol, data_dir).items()):
             action, sub = key.rsplit("_", 1)
-            pos = (full_positions_mm(raw, protocol)[:, joints] / 1000.0).astype(np.float32)
             for phase in phases:
                 out.append(Sequence(subject, action, int(sub), phase, pos[phase::2]))
     return out

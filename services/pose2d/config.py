@@ -29,7 +29,7 @@ class Pose2DSettings(BaseSettings):
                                 description="per-subject, per-joint 3D offset projected into both views (true cross-view correlation)")
     offset_frame_std_m: float = Field(0.01, ge=0, le=0.2, description="per-frame 3D offset shared by both views")
     sigma_miscal: float = Field(1.0, gt=0, le=10, description="reported sigma = true sigma * this (1: calibrated)")
-    ood_rate: float = Field(0.05, ge=0, lt=0.5, description="fraction of frames in a simulated OOD event (paper eps_OOD = 5 %)")
+    ood_rate: float = Field(0.05, ge=0, lt=0.5, description="fraction of frames in a simulated OOD event (paper eps_OOD = 0.05)")
     event_frames_min: int = Field(3, ge=1, description="shortest OOD event (frames)")
     event_frames_max: int = Field(12, ge=1, description="longest OOD event (frames)")
     event_types: CsvList = Field(default_factory=lambda: list(EVENT_TYPES), description="OOD events drawn uniformly")

@@ -55,6 +55,7 @@ class Detector2D(Protocol):
     """Any 2D pose backend: per camera id, the people detected in that view (possibly none)."""
 
     name: str
+    source: str  # tag carried by every pose built from this backend ('simulated', 'yolo', ...)
 
     def detect(self, tick: StereoInput) -> dict[str, list[Detection2D]]: ...
 
@@ -64,6 +65,7 @@ class ImageDetector:
     and never reads ``tick.truth``, so an image backend cannot see ground truth by construction."""
 
     name = "image"
+    source = "image"
 
     def detect_image(self, cam: str, image: np.ndarray) -> list[Detection2D]:
         raise NotImplementedError

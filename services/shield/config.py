@@ -40,9 +40,23 @@ class ShieldSettings(BaseSettings):
     status_every: int = Field(4, ge=1, description="publish status every n-th cycle (4: 25 Hz)")
     producer_service: str = Field("motion", description="liveliness service name of the occupancy producer")
     require_producer: bool = Field(True, description="STOP while no producer liveliness token is seen")
-    robot_model: Literal["workspace"] = Field("workspace", description="robot geometry source")
+    robot_model: Literal["panda", "workspace"] = Field(
+        "panda", description="panda: simulated Franka Panda + failsafe verification (issue 7); "
+        "workspace: static capsule envelope + SSM clearance (foundation)")
     workspace: CsvList = Field(default_factory=lambda: list(DEFAULT_WORKSPACE),
                                description="capsules 'ax ay az bx by bz r' (m, world), comma-separated")
+    # Failsafe verification (robot_model=panda), docs/notes/shield.md §3.
+    interval_s: float = Field(0.02, gt=0.0, description="verification interval (s)")
+    speed_levels: CsvList = Field(default_factory=lambda: ["1", "0.75", "0.5", "0.25", "0"],
+                                  description="candidate path-speed levels, fastest first (0 = brake)")
+    nominal_accel: float = Field(2.0, gt=0.0, description="nominal path joint acceleration bound (rad/s^2)")
+    nominal_jerk: float = Field(15.0, gt=0.0, description="nominal path joint jerk bound (rad/s^3)")
+    transport_s: float = Field(0.005, ge=0.0, description="command transport + controller delay added to data age (s)")
+    verify_margin_m: float = Field(0.0, ge=0.0, description="extra clearance required beyond the capsules (m)")
+    plan_sample_s: float = Field(0.005, gt=0.0, description="sampling of the plan sent in the command (s)")
+    degraded_policy: Literal["stop", "worst_case"] = Field(
+        "stop", description="on untrusted data: stop (brake on the last verified plan) or worst_case "
+        "(verify against the set growing from the last valid pose, at most SLOW)")
     # ISO/TS 15066 protective separation distance S_p, reported beside the set-based margin.
     sp_robot_speed_mps: float = Field(1.0, ge=0.0, description="v_r: robot speed towards the human (m/s)")
     sp_stopping_distance_m: float = Field(0.1, ge=0.0, description="S_s (B): robot stopping distance (m)")
@@ -56,6 +70,15 @@ class ShieldSettings(BaseSettings):
             raise ValueError(f"slow_distance_m={self.slow_distance_m} must be >= stop_distance_m={self.stop_distance_m}")
         if self.reaction_time_s < self.cycle_s:
             raise ValueError(f"reaction_time_s={self.reaction_time_s} must include one cycle_s={self.cycle_s}")
+        levels = self.levels()
+        if not levels or any(not 0.0 <= x <= 1.0 for x in levels):
+            raise ValueError(f"speed_levels={self.speed_levels} must be numbers in [0, 1]")
         if self.command_validity_s < self.cycle_s:
             raise ValueError(f"command_validity_s={self.command_validity_s} shorter than cycle_s={self.cycle_s}")
         return self
+
+    def levels(self) -> tuple[float, ...]:
+        try:
+            return tuple(float(x) for x in self.speed_levels)
+        except ValueError:
+            raise ValueError(f"speed_levels={self.speed_levels} must be numbers") from None

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from services.shield.braking import PathState
 from services.shield.config import ShieldSettings
+from services.shield.failsafe import CycleResult, Failsafe, TrackedHuman
 from services.shield.inputs import StreamState
 from services.shield.separation import HumanSet, min_separation
 from services.shield.workspace import RobotCapsules
@@ -38,9 +40,23 @@ class Verdict:
         return f"{self.reason}: {self.detail}" if self.detail else self.reason
 
 
-def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsules, cfg: ShieldSettings) -> Verdict | None:
-    """Verdict for one occupancy key; None for a key that only ever carried rejected messages long
-    ago (``reject_hold_s``), so garbage on an unused key cannot stop the cell forever."""
+@dataclass(frozen=True)
+class Trusted:
+    """A person's occupancy that passed every trust check: its set, data age now (>= 0), the growth
+    speed to use, and the best state it allows (SLOW for OOD / fallback sets)."""
+
+    human: str
+    set: HumanSet
+    age: float
+    v: float
+    cap: ShieldState
+    data_stamp: float
+
+
+def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings) -> Trusted | Verdict | None:
+    """Trust checks of one occupancy key: a :class:`Trusted` set, a STOP :class:`Verdict` saying why
+    not, or None for a key that only ever carried rejected messages long ago (``reject_hold_s``), so
+    garbage on an unused key cannot stop the cell forever."""
     rec = s.rec
     if rec is None:
         if s.last_reject_mono is not None and now_mono - s.last_reject_mono <= cfg.reject_hold_s:
@@ -62,9 +78,17 @@ def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsu
     if occ.ood and not occ.fallback:
         return Verdict("STOP", "ood", "OOD occupancy without fallback sets", **base)
     cap: ShieldState = "SLOW" if (occ.ood or occ.fallback) else "CONTINUE"
-    tau_a = max(age, 0.0)
-    v = max(cfg.v_human, h.v_max)
-    sep = min_separation(h, robot, tau_a, tau_a + cfg.reaction_time_s + cfg.stopping_time_s, v)
+    return Trusted(s.human, h, max(age, 0.0), max(cfg.v_human, h.v_max), cap, occ.stamp)
+
+
+def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsules, cfg: ShieldSettings) -> Verdict | None:
+    """Phase-1 verdict for one key: trust checks, then the clearance over [age, age + T_r + T_s]
+    against the static robot envelope."""
+    t = check_trust(s, now, now_mono, cfg)
+    if not isinstance(t, Trusted):
+        return t
+    base = dict(human=t.human, data_age_s=now - t.data_stamp, data_stamp=t.data_stamp)
+    sep = min_separation(t.set, robot, t.age, t.age + cfg.reaction_time_s + cfg.stopping_time_s, t.v)
     if sep is None:
         return Verdict("STOP", "invalid", "no valid occupancy step covers the current time", **base)
     where = f"clearance {sep.clearance:.3f} m ({sep.part} - link {sep.link})"
@@ -72,7 +96,7 @@ def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsu
         return Verdict("STOP", "near", where, clearance_m=sep.clearance, **base)
     if sep.clearance <= cfg.slow_distance_m:
         return Verdict("SLOW", "approach", where, clearance_m=sep.clearance, **base)
-    if cap == "SLOW":
+    if t.cap == "SLOW":
         return Verdict("SLOW", "fallback_sets", f"OOD/fallback occupancy; {where}", clearance_m=sep.clearance, **base)
     return Verdict("CONTINUE", "clear", where, clearance_m=sep.clearance, **base)
 
@@ -92,3 +116,60 @@ def decide(streams: list[StreamState], now: float, now_mono: float, producer_ali
     # Worst state first; among equals a trust failure (no clearance) before the smallest clearance.
     worst = max(verdicts, key=lambda v: (SEVERITY[v.state], v.clearance_m is None, -(v.clearance_m or 0.0)))
     return Verdict(worst.state, worst.reason, worst.detail, worst.human, **summary), verdicts
+
+
+# Trust failures after which the last accepted message is still a valid pose to grow from.
+WORST_CASE_REASONS = frozenset({"stale", "watchdog", "rejected", "producer_lost"})
+
+
+def decide_verified(streams: list[StreamState], now: float, now_mono: float, producer_alive: bool,
+                    failsafe: Failsafe, state: PathState, cfg: ShieldSettings) -> tuple[Verdict, CycleResult | None]:
+    """Issue-7 cycle: trust checks, then the failsafe candidates verified against the trusted sets.
+
+    ``degraded_policy='stop'`` (default): any trust failure -> STOP on the last verified plan (no new
+    plan; its tail brakes). ``'worst_case'``: a failed person whose last accepted message is a valid
+    pose is replaced by the worst-case set growing at v from that pose, and the cell is capped at
+    SLOW; failures without such a pose still STOP. A lost producer is a trust failure of everyone.
+    Result plan None means: keep executing the last verified plan."""
+    trusted: list[Trusted] = []
+    failures: list[Verdict] = []
+    ages: list[float] = []
+    for s in streams:
+        t = check_trust(s, now, now_mono, cfg)
+        if t is None:
+            continue
+        if isinstance(t, Trusted) and cfg.require_producer and not producer_alive:
+            t = Verdict("STOP", "producer_lost", f"no '{cfg.producer_service}' liveliness token",
+                        t.human, data_age_s=now - t.data_stamp, data_stamp=t.data_stamp)
+        if isinstance(t, Trusted):
+            trusted.append(t)
+            ages.append(now - t.data_stamp)
+            continue
+        failures.append(t)
+        if t.data_age_s is not None:
+            ages.append(t.data_age_s)
+        if cfg.degraded_policy == "worst_case" and t.reason in WORST_CASE_REASONS and s.rec is not None:
+            h = HumanSet.from_occupancy(s.rec.msg).worst_case()
+            trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
+    summary = dict(data_age_s=max(ages) if ages else None,
+                   data_stamp=min((t.data_stamp for t in trusted), default=0.0))
+    if not trusted and not failures:
+        return Verdict("STOP", "no_data", "no occupancy received", **summary), None
+    if failures and (cfg.degraded_policy == "stop" or not trusted or
+                     any(f.reason not in WORST_CASE_REASONS for f in failures)):
+        f = failures[0]
+        return Verdict("STOP", f.reason, f.detail + "; braking on the last verified plan", f.human, **summary), None
+    cap = "SLOW" if failures or any(t.cap == "SLOW" for t in trusted) else "CONTINUE"
+    humans = [TrackedHuman(t.set, t.age + cfg.transport_s, t.v) for t in trusted]
+    res = failsafe.cycle(state, humans, max_level=1.0 if cap == "CONTINUE" else cfg.slow_override)
+    v = dict(clearance_m=res.clearance_m, **summary)
+    if res.plan is None:
+        if res.checked == 0:
+            return Verdict("STOP", "invalid", "no valid occupancy step covers the plan; braking on the last verified plan", **v), res
+        return Verdict("STOP", "unverified", "no candidate verified; braking on the last verified plan", **v), res
+    if res.level >= 1.0:
+        return Verdict("CONTINUE", "verified", "full speed verified to standstill", **v), res
+    if res.level > 0.0:
+        why = "fallback sets" if cap == "SLOW" else "faster candidates not verified"
+        return Verdict("SLOW", "verified_slow", f"speed {res.level:.2f} verified ({why})", **v), res
+    return Verdict("STOP", "braking", "braking plan verified", **v), res

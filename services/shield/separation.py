@@ -39,6 +39,13 @@ class HumanSet:
         seg = np.stack([occ.centers[:, pj[:, 0]], occ.centers[:, pj[:, 1]]], axis=2)
         return cls(occ.human, occ.stamp, occ.t_offsets, seg, occ.part_radii, occ.valid, list(occ.parts), occ.v_max)
 
+    def worst_case(self) -> "HumanSet":
+        """Only step 0 (the last valid pose) kept: the set then grows at the speed bound from it,
+        the fallback for data that can no longer be trusted as a prediction."""
+        valid = np.zeros_like(self.valid)
+        valid[0] = self.valid[0]
+        return HumanSet(self.human, self.stamp, self.t_offsets, self.seg, self.radii, valid, self.parts, self.v_max)
+
     @property
     def horizon_s(self) -> float:
         return float(self.t_offsets[-1])
@@ -75,6 +82,15 @@ def window_capsules(h: HumanSet, tau_a: float, tau_b: float, v: float) -> tuple[
         rads.append(cover[1])
     seg = np.concatenate(segs, axis=0)
     return seg[:, 0], seg[:, 1], np.concatenate(rads)
+
+
+def interval_capsules(h: HumanSet, tau_a: float, tau_b: float, v: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """One capsule per part covering [tau_a, tau_b] (latest valid step <= tau_a grown to tau_b): the
+    cheaper cover the failsafe uses for its short (20 ms) intervals. None without a valid step."""
+    cover = interval_cover(tau_a, tau_b, h.t_offsets, h.seg, h.radii, h.valid, v)
+    if cover is None:
+        return None
+    return cover[0][:, 0], cover[0][:, 1], cover[1]
 
 
 def min_separation(h: HumanSet, robot: RobotCapsules, tau_a: float, tau_b: float, v: float) -> Separation | None:

@@ -6,12 +6,16 @@ hearing from the shield must brake on its own."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
+from services.shield import panda
+from services.shield.cell import build_cell
 from services.shield.config import ShieldSettings
-from services.shield.decision import Verdict, decide
-from services.shield.inputs import OccupancyInbox
+from services.shield.decision import Verdict, decide, decide_verified
+from services.shield.inputs import OccupancyInbox, StreamState
+from services.shield.robot import RobotInterface, SimulatedRobot
 from services.shield.ssm import protective_separation_distance
 from services.shield.workspace import RobotCapsules, parse_workspace
 from shared import keys
@@ -27,8 +31,55 @@ EMPTY_T = np.zeros(0)
 EMPTY_Q = np.zeros((0, 0))
 
 
-def robot_capsules(cfg: ShieldSettings) -> RobotCapsules:
-    return parse_workspace(cfg.workspace)
+@dataclass
+class Tick:
+    """What one cycle decided: verdict, speed override, the plan to send, the robot's capsules now."""
+
+    verdict: Verdict
+    override: float
+    plan_t: np.ndarray
+    plan_q: np.ndarray
+    capsules: RobotCapsules
+    checked: int = 0
+
+
+class WorkspaceMode:
+    """Foundation shield: static capsule envelope, SSM clearance over [age, age + T_r + T_s]."""
+
+    def __init__(self, cfg: ShieldSettings) -> None:
+        self.cfg = cfg
+        self.robot = parse_workspace(cfg.workspace)
+
+    def tick(self, streams: list[StreamState], now: float, mono: float, alive: bool, dt: float) -> Tick:
+        v, _ = decide(streams, now, mono, alive, self.robot, self.cfg)
+        return Tick(v, OVERRIDE.get(v.state, self.cfg.slow_override), EMPTY_T, EMPTY_Q, self.robot)
+
+
+class PandaMode:
+    """Issue-7 shield: the simulated Panda executes the fastest verified plan (failsafe cycle)."""
+
+    def __init__(self, cfg: ShieldSettings, robot: RobotInterface | None = None) -> None:
+        self.cfg = cfg
+        self.cell = build_cell(cfg)
+        self.robot: RobotInterface = robot or SimulatedRobot(self.cell.path)
+
+    def tick(self, streams: list[StreamState], now: float, mono: float, alive: bool, dt: float) -> Tick:
+        self.robot.step(dt)
+        verdict, res = decide_verified(streams, now, mono, alive, self.cell.failsafe, self.robot.path_state(), self.cfg)
+        if res is not None and res.plan is not None:
+            self.robot.execute(res.plan)
+        override = res.level if res is not None and res.plan is not None else 0.0
+        plan, t_now = self.robot.plan, getattr(self.robot, "t", 0.0)
+        rest = max(plan.end - t_now, 0.0)
+        rel = np.arange(0.0, rest + self.cfg.plan_sample_s, self.cfg.plan_sample_s)
+        q, _ = plan.joints(t_now + rel)
+        qc, _ = self.robot.joints()
+        a, b, r = panda.link_capsules(qc[None])
+        return Tick(verdict, override, rel, q, RobotCapsules(a[0], b[0], r), res.checked if res else 0)
+
+
+def make_mode(cfg: ShieldSettings) -> WorkspaceMode | PandaMode:
+    return PandaMode(cfg) if cfg.robot_model == "panda" else WorkspaceMode(cfg)
 
 
 def sp_iso(cfg: ShieldSettings) -> float:
@@ -37,16 +88,17 @@ def sp_iso(cfg: ShieldSettings) -> float:
         cfg.sp_stopping_distance_m, cfg.sp_intrusion_m, cfg.sp_sensing_uncertainty_m, cfg.sp_robot_uncertainty_m)
 
 
-def make_command(cfg: ShieldSettings, seq: int, now: float, v: Verdict) -> ShieldCommand:
+def make_command(cfg: ShieldSettings, seq: int, now: float, tick: Tick) -> ShieldCommand:
+    v = tick.verdict
     return ShieldCommand(
-        seq=seq, stamp=now, robot=cfg.robot, state=v.state,
-        speed_override=OVERRIDE.get(v.state, cfg.slow_override), reason=v.text, data_stamp=v.data_stamp,
-        valid_until=now + cfg.command_validity_s, plan_t=EMPTY_T, plan_q=EMPTY_Q)
+        seq=seq, stamp=now, robot=cfg.robot, state=v.state, speed_override=tick.override, reason=v.text,
+        data_stamp=v.data_stamp, valid_until=now + cfg.command_validity_s, plan_t=tick.plan_t, plan_q=tick.plan_q)
 
 
-def make_status(cfg: ShieldSettings, seq: int, now: float, v: Verdict, robot: RobotCapsules, timer: CycleTimer,
+def make_status(cfg: ShieldSettings, seq: int, now: float, tick: Tick, timer: CycleTimer,
                 counters: dict[str, int], humans: list[str], sp: float) -> ShieldStatus:
     p50, p99 = timer.percentiles_ms()
+    v, robot = tick.verdict, tick.capsules
     return ShieldStatus(
         seq=seq, stamp=now, robot=cfg.robot, state=v.state, reason=v.text, data_age_s=v.data_age_s,
         min_separation_m=v.clearance_m, sp_iso_m=sp, link_a=robot.a, link_b=robot.b, link_r=robot.r,
@@ -55,7 +107,7 @@ def make_status(cfg: ShieldSettings, seq: int, now: float, v: Verdict, robot: Ro
 
 def run(ctx: ServiceContext[ShieldSettings]) -> None:
     cfg, log, counters = ctx.settings, ctx.log, ctx.counters
-    robot = robot_capsules(cfg)
+    mode = make_mode(cfg)
     sp = sp_iso(cfg)
     inbox = OccupancyInbox(ctx.session, keys.ALL_OCCUPANCY, Occupancy, counters,
                            max_age_s=cfg.max_data_age_s, name="occupancy", logger=log)
@@ -63,18 +115,22 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
     pub_cmd = safety_publisher(ctx.session, keys.shield_command(cfg.robot))
     pub_status = safety_publisher(ctx.session, keys.shield_status(cfg.robot))
     timer = CycleTimer(cfg.cycle_s)
-    log.info("shield %s: %d robot capsules, cycle %.1f ms, v_human %.2f m/s, window T_r+T_s %.3f s, S_p %.3f m",
-             cfg.robot, robot.r.shape[0], cfg.cycle_s * 1e3, cfg.v_human,
-             cfg.reaction_time_s + cfg.stopping_time_s, sp)
+    log.info("shield %s: model %s, cycle %.1f ms, v_human %.2f m/s, T_r+T_s %.3f s, S_p %.3f m, policy %s",
+             cfg.robot, cfg.robot_model, cfg.cycle_s * 1e3, cfg.v_human,
+             cfg.reaction_time_s + cfg.stopping_time_s, sp, cfg.degraded_policy)
     t0 = time.monotonic()
-    n = 0
+    n = n_prev = 0
     last_state = ""
+    last_tick: Tick | None = None
     try:
         while not ctx.stop.is_set():
             start = time.monotonic()
             now = time.time()
-            verdict, per_human = decide(inbox.streams(), now, start, alive.service_alive(cfg.producer_service), robot, cfg)
-            pub_cmd.put(encode(make_command(cfg, n, now, verdict)))
+            streams = inbox.streams()
+            tick = mode.tick(streams, now, start, alive.service_alive(cfg.producer_service), (n - n_prev) * cfg.cycle_s)
+            n_prev = n
+            verdict = tick.verdict
+            pub_cmd.put(encode(make_command(cfg, n, now, tick)))
             counters.inc("published.command")
             counters.inc(f"state.{verdict.state}")
             if verdict.state != "CONTINUE":
@@ -85,9 +141,12 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
             if n % cfg.status_every == 0:
                 snap = counters.snapshot()
                 snap["cycle_overruns"] = timer.overruns
-                pub_status.put(encode(make_status(cfg, n, now, verdict, robot, timer, snap,
-                                                  sorted({v.human for v in per_human}), sp)))
+                pub_status.put(encode(make_status(cfg, n, now, tick, timer, snap,
+                                                  sorted({x.human for x in streams}), sp)))
                 counters.inc("published.status")
+            if tick.checked:
+                counters.inc("failsafe.candidates", tick.checked)
+            last_tick = tick
             timer.add(time.monotonic() - start)
             n += 1
             next_t = t0 + n * cfg.cycle_s
@@ -99,9 +158,11 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
                 n = max(n, n_skip)
             ctx.stop.wait(max(0.0, next_t - time.monotonic()))
     finally:
-        # Leaving: tell the executor to stop now rather than when the last command expires.
-        now = time.time()
-        pub_cmd.put(encode(make_command(cfg, n + 1, now, Verdict("STOP", "shutdown", "shield stopping"))))
+        if last_tick is not None:
+            # Leaving: say STOP; the executor keeps the last verified plan, which ends at rest.
+            bye = Verdict("STOP", "shutdown", "shield stopping; braking on the last verified plan")
+            pub_cmd.put(encode(make_command(cfg, n + 1, time.time(), Tick(
+                bye, 0.0, last_tick.plan_t, last_tick.plan_q, last_tick.capsules))))
         p50, p99 = timer.percentiles_ms()
         log.info("cycle p50 %.3f ms p99 %.3f ms, overruns %d", p50, p99, timer.overruns)
         inbox.undeclare()

@@ -8,6 +8,7 @@ is a physically consistent skeleton. Segment lengths are fractions of stature H 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,25 +94,17 @@ def rot_z(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _sagittal(angle: float) -> np.ndarray:
-    """Unit vector hanging down (-z) rotated forward (+x) by ``angle`` about the body's y axis."""
-    return np.array([np.sin(angle), 0.0, -np.cos(angle)])
-
-
-def _rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
 ARM_ABDUCTION = 0.12  # rad: arms hang slightly away from the trunk
+REACH_MAX = 0.93  # scripted wrist targets stay within this fraction of the arm's length
 
 
 def two_link_elbow(shoulder: np.ndarray, wrist: np.ndarray, l1: float, l2: float,
                    pole: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Elbow and (reachable) wrist for a wrist target: law of cosines, bend towards ``pole``.
 
-    A target out of reach is pulled along the shoulder-target line to 0.999 of the arm's length,
-    so bone lengths stay exact."""
+    A target out of reach is pulled along the shoulder-target line to 0.999 of the arm's length
+    (bone lengths stay exact); scripts keep their targets within :data:`REACH_MAX` of it, because
+    near full stretch (an IK singularity) the elbow whips round far faster than the wrist."""
     d_vec = wrist - shoulder
     d = float(np.linalg.norm(d_vec))
     n = d_vec / d if d > 1e-9 else np.array([0.0, 0.0, -1.0])
@@ -129,35 +122,41 @@ def two_link_elbow(shoulder: np.ndarray, wrist: np.ndarray, l1: float, l2: float
 def pose(dims: BodyDims, st: BodyState) -> np.ndarray:
     """Joints [13, 3] m (wire order) in the world for body state ``st``.
 
-    The pelvis height keeps the lower foot at ankle height (no floating, no sinking)."""
+    The pelvis height keeps the lower foot at ankle height (no floating, no sinking). Scalar math
+    in the body frame (x forward, y left, z up), then one rotation: this runs for every governor
+    cell and every tick, and small-array numpy calls would cost several times more."""
+    th, sk = dims.thigh, dims.shank
+    legs_z = [th * math.cos(st.hip[i]) + sk * math.cos(st.hip[i] - st.knee[i]) for i in (0, 1)]
+    pz = dims.ankle_height + max(legs_z)
+    ux, uz = math.sin(st.lean), math.cos(st.lean)
+    shx, shz = dims.trunk * ux, dims.trunk * uz
+    hw, sw = 0.5 * dims.hip_width, 0.5 * dims.shoulder_width
+    b = [(0.0, 0.0, 0.0)] * NUM_JOINTS
+    b[J["head"]] = (shx + dims.neck_head * ux, 0.0, shz + dims.neck_head * uz)
+    ca, sa = math.cos(ARM_ABDUCTION), math.sin(ARM_ABDUCTION)
+    for i, (side, sign) in enumerate((("l", 1.0), ("r", -1.0))):
+        hy = sign * hw
+        b[J[f"{side}_hip"]] = (0.0, hy, 0.0)
+        a1, a2 = st.hip[i], st.hip[i] - st.knee[i]
+        kx, kz = th * math.sin(a1), -th * math.cos(a1)
+        b[J[f"{side}_knee"]] = (kx, hy, kz)
+        b[J[f"{side}_ankle"]] = (kx + sk * math.sin(a2), hy, kz - sk * math.cos(a2))
+        sy = sign * sw
+        b[J[f"{side}_shoulder"]] = (shx, sy, shz)
+        # Sagittal direction (sin a, 0, -cos a) tilted outwards by the abduction about body x.
+        s1, s2 = st.shoulder[i], st.shoulder[i] + st.elbow[i]
+        u1 = (math.sin(s1), sign * sa * math.cos(s1), -ca * math.cos(s1))
+        u2 = (math.sin(s2), sign * sa * math.cos(s2), -ca * math.cos(s2))
+        lu, lf = dims.upper_arm, dims.forearm
+        e = (shx + lu * u1[0], sy + lu * u1[1], shz + lu * u1[2])
+        b[J[f"{side}_elbow"]] = e
+        b[J[f"{side}_wrist"]] = (e[0] + lf * u2[0], e[1] + lf * u2[1], e[2] + lf * u2[2])
+    c, s_ = math.cos(st.yaw), math.sin(st.yaw)
+    body = np.array(b)
     out = np.empty((NUM_JOINTS, 3))
-    rz = rot_z(st.yaw)
-    legs_z = [dims.thigh * np.cos(st.hip[i]) + dims.shank * np.cos(st.hip[i] - st.knee[i]) for i in (0, 1)]
-    pelvis = np.array([st.xy[0], st.xy[1], dims.ankle_height + max(legs_z)])
-    up = np.array([np.sin(st.lean), 0.0, np.cos(st.lean)])
-    lat = np.array([0.0, 1.0, 0.0])  # body left
-    sh_c = dims.trunk * up
-    body = {
-        "head": sh_c + dims.neck_head * up,
-        "l_shoulder": sh_c + 0.5 * dims.shoulder_width * lat,
-        "r_shoulder": sh_c - 0.5 * dims.shoulder_width * lat,
-        "l_hip": 0.5 * dims.hip_width * lat,
-        "r_hip": -0.5 * dims.hip_width * lat,
-    }
-    for i, side in enumerate("lr"):
-        hip = body[f"{side}_hip"]
-        knee = hip + dims.thigh * _sagittal(st.hip[i])
-        body[f"{side}_knee"] = knee
-        body[f"{side}_ankle"] = knee + dims.shank * _sagittal(st.hip[i] - st.knee[i])
-        sign = 1.0 if side == "l" else -1.0
-        sh = body[f"{side}_shoulder"]
-        abd = _rot_x(sign * ARM_ABDUCTION)  # arm plane tilted outwards
-        upper = abd @ _sagittal(st.shoulder[i])
-        fore = abd @ _sagittal(st.shoulder[i] + st.elbow[i])
-        body[f"{side}_elbow"] = sh + dims.upper_arm * upper
-        body[f"{side}_wrist"] = body[f"{side}_elbow"] + dims.forearm * fore
-    for name, p in body.items():
-        out[J[name]] = pelvis + rz @ p
+    out[:, 0] = c * body[:, 0] - s_ * body[:, 1] + st.xy[0]
+    out[:, 1] = s_ * body[:, 0] + c * body[:, 1] + st.xy[1]
+    out[:, 2] = body[:, 2] + pz
     if st.reach is not None:
         side, target, pole = st.reach
         sh = out[J[f"{side}_shoulder"]]

@@ -1,8 +1,11 @@
 """Training configuration: one pydantic model per stage, stages as data, two profiles.
 
 Profiles: ``deployment`` (J=13, world coordinates; stages 1-4) and ``literature`` (J=22, root
-removed; stages 1-3). Steps/batches sized for the 2-core CPU (motion_model.md §3): stage 1
-≈ 30 min, all stages ≈ 70 min at ≈ 1,300 samples/s on one thread.
+removed; stages 1-3). Steps/batches sized for the 2-core CPU (motion_model.md §3) at
+≈ 1,300 samples/s on one thread. The machine is shared, and under load throughput halves, so
+every stage also has a wall-clock budget: the LR/λ schedules run on progress
+p = max(step/steps, minutes/budget) and the stage ends at p = 1. On a quiet machine the step
+count binds (bit-reproducible); under contention the budget binds (fewer, annealed steps).
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ class StageConfig(BaseModel):
     warmup_steps: int = 300
     weight_decay: float = 1e-4
     clip_norm: float = 1.0
-    # Loss = nll_weight·NLL(m) + λ(t)·pose; λ linear from pose_weight_start to pose_weight_end.
+    # Loss = nll_weight·NLL(m) + λ·pose; λ linear in progress from pose_weight_start to _end.
     nll_weight: float = 0.0
     pose_loss: Literal["mpjpe_m", "l1_mm"] = "mpjpe_m"
     pose_weight_start: float = 1.0
@@ -39,7 +42,9 @@ class StageConfig(BaseModel):
     select_by: Literal["mpjpe", "nll"] = "mpjpe"
     max_mpjpe_increase: float = Field(0.05, description="nll selection: allowed MPJPE rise")
     eval_every: int = 500
-    max_minutes: float = Field(45.0, description="safety stop (checkpoint kept)")
+    time_budget_minutes: float = Field(
+        30.0, gt=0, description="schedule progress = max(step/steps, minutes/budget)"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> "StageConfig":
@@ -70,23 +75,24 @@ class ProfileConfig(BaseModel):
     threads: int = Field(default_factory=lambda: int(os.environ.get("HRC_TORCH_THREADS", "1")))
 
 
-def _stages(with_stage4: bool, stage1_steps: int) -> dict[int, StageConfig]:
+def _stages(with_stage4: bool, stage1_steps: int, stage1_minutes: float) -> dict[int, StageConfig]:
     stages = {
         1: StageConfig(
             number=1, description="deterministic base predictor: MPJPE + velocity loss, GT inputs",
             trains="backbone", steps=stage1_steps, lr=1e-3, warmup_steps=300,
+            time_budget_minutes=stage1_minutes,
         ),
         2: StageConfig(
             number=2, description="uncertainty head only (backbone frozen), Gaussian NLL",
             trains="head", init_from_stage=1, steps=1500, lr=1e-3, warmup_steps=100,
             nll_weight=1.0, pose_weight_start=0.0, pose_weight_end=0.0, velocity_weight=0.0,
-            init_head_from_errors=True, select_by="nll", eval_every=250,
+            init_head_from_errors=True, select_by="nll", eval_every=250, time_budget_minutes=6.0,
         ),
         3: StageConfig(
             number=3, description="end to end, NLL + λ·L1(mm), λ 1 -> 0.1",
             trains="all", init_from_stage=2, steps=1500, lr=2e-4, warmup_steps=100,
             nll_weight=1.0, pose_loss="l1_mm", pose_weight_start=1.0, pose_weight_end=0.1,
-            velocity_weight=0.0, select_by="nll", eval_every=250,
+            velocity_weight=0.0, select_by="nll", eval_every=250, time_budget_minutes=8.0,
         ),
     }
     if with_stage4:
@@ -95,6 +101,7 @@ def _stages(with_stage4: bool, stage1_steps: int) -> dict[int, StageConfig]:
             trains="all", init_from_stage=3, steps=1500, lr=1e-4, warmup_steps=100,
             nll_weight=1.0, pose_loss="l1_mm", pose_weight_start=0.1, pose_weight_end=0.1,
             velocity_weight=0.0, estimated_input_fraction=0.5, select_by="nll", eval_every=250,
+            time_budget_minutes=8.0,
         )
     return stages
 
@@ -106,7 +113,7 @@ def profile(name: str) -> ProfileConfig:
             name="deployment",
             model=MotionModelConfig(num_joints=13, canonicalize=True, hip_joints=(7, 8)),
             augment=AugmentConfig(time_reversal_p=0.5, mirror_p=0.5, scale_range=(0.92, 1.08)),
-            stages=_stages(True, stage1_steps=6000),
+            stages=_stages(True, stage1_steps=6000, stage1_minutes=28.0),
             final_stage=4,
         )
     if name == "literature":
@@ -114,7 +121,7 @@ def profile(name: str) -> ProfileConfig:
             name="literature",
             model=MotionModelConfig(num_joints=22, canonicalize=False),
             augment=AugmentConfig(time_reversal_p=0.5),
-            stages=_stages(False, stage1_steps=8000),
+            stages=_stages(False, stage1_steps=9000, stage1_minutes=36.0),
             final_stage=3,
         )
     raise ValueError(f"unknown profile {name!r}; use 'deployment' or 'literature'")

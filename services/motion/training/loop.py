@@ -31,12 +31,14 @@ def stage_dir(run_dir: Path, prof: str, stage: int) -> Path:
     return run_dir / prof / f"stage{stage}"
 
 
-def lr_at(step: int, st: StageConfig) -> float:
-    """Linear warm-up, then cosine from lr to lr_final."""
+def lr_at(step: int, progress: float, st: StageConfig) -> float:
+    """Linear warm-up (steps), then cosine from lr to lr_final over schedule progress [0, 1]."""
     if step < st.warmup_steps:
         return st.lr * (step + 1) / st.warmup_steps
-    frac = (step - st.warmup_steps) / max(1, st.steps - st.warmup_steps)
-    return st.lr_final + 0.5 * (st.lr - st.lr_final) * (1 + math.cos(math.pi * min(frac, 1.0)))
+    p0 = st.warmup_steps / st.steps
+    frac = (progress - p0) / max(1e-9, 1.0 - p0)
+    frac = min(max(frac, 0.0), 1.0)
+    return st.lr_final + 0.5 * (st.lr - st.lr_final) * (1 + math.cos(math.pi * frac))
 
 
 def nominal_covs(shape: tuple[int, ...], sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -75,19 +77,23 @@ def prepare(
     """Canonical (observed poses, cov features, targets, last GT observed) for a window batch."""
     cfg = model.cfg
     obs, target = windows[:, : cfg.k_in], windows[:, cfg.k_in :]
-    covs, valid = nominal_covs(obs.shape, cfg.nominal_input_sigma_m)
-    n_est = int(round(est_fraction * obs.shape[0]))
+    b, t, j = obs.shape[:3]
+    # GT inputs: isotropic nominal Σ is rotation invariant, so its features are a constant.
+    nom_c, nom_v = nominal_covs((1, 1, j), cfg.nominal_input_sigma_m)
+    feats = covariance_features(nom_c, nom_v).expand(b, t, -1)
+    n_est = int(round(est_fraction * b))
     if n_est:
         noisy, c_est, v_est = simulate_estimated_inputs(obs[:n_est], gen)
         obs = torch.cat([noisy, obs[n_est:]], 0)
-        covs = torch.cat([c_est, covs[n_est:]], 0)
-        valid = torch.cat([v_est, valid[n_est:]], 0)
     origin, rot = canonical_frame(obs, cfg.canonicalize, cfg.hip_joints)
-    obs_c = torch.einsum("bij,btkj->btki", rot, obs - origin)
-    tgt_c = torch.einsum("bij,btkj->btki", rot, target - origin)
-    cov_c = torch.einsum("bij,btkjl,bml->btkim", rot, covs, rot)
-    last_gt = torch.einsum("bij,btkj->btki", rot, windows[:, cfg.k_in - 1 : cfg.k_in] - origin)
-    return obs_c, covariance_features(cov_c, valid), tgt_c, last_gt
+    rt = rot[:, None, None]
+    obs_c = (obs - origin) @ rot.transpose(1, 2)[:, None]
+    tgt_c = (target - origin) @ rot.transpose(1, 2)[:, None]
+    last_gt = (windows[:, cfg.k_in - 1 : cfg.k_in] - origin) @ rot.transpose(1, 2)[:, None]
+    if n_est:
+        cov_c = rt[:n_est] @ c_est @ rt[:n_est].transpose(-1, -2)
+        feats = torch.cat([covariance_features(cov_c, v_est), feats[n_est:]], 0)
+    return obs_c, feats, tgt_c, last_gt
 
 
 @torch.no_grad()
@@ -138,11 +144,11 @@ def _trainable(model: DCTFormer, st: StageConfig) -> list[torch.nn.Parameter]:
 
 
 def stage_loss(
-    model: DCTFormer, st: StageConfig, windows: torch.Tensor, step: int, gen: torch.Generator
+    model: DCTFormer, st: StageConfig, windows: torch.Tensor, progress: float, gen: torch.Generator
 ) -> tuple[torch.Tensor, dict[str, float]]:
     obs, feats, tgt, last_gt = prepare(model, windows, st.estimated_input_fraction, gen)
     mean, chol = model(obs, feats)
-    frac = step / max(1, st.steps - 1)
+    frac = min(progress, 1.0)
     lam = st.pose_weight_start + (st.pose_weight_end - st.pose_weight_start) * frac
     total = torch.zeros(())
     parts: dict[str, float] = {}
@@ -219,12 +225,14 @@ def run_stage(
     opt = torch.optim.AdamW(params, lr=st.lr, weight_decay=st.weight_decay)
     step, best = 0, {"score": float("inf")}
     ref_mpjpe = None
+    minutes_before = 0.0
     last_path = out / "last.pt"
     if last_path.is_file() and not fresh:
         ck = torch.load(last_path, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         step, best, ref_mpjpe = ck["step"], ck["best"], ck.get("ref_mpjpe")
+        minutes_before = ck.get("minutes", 0.0)
         rng.bit_generator.state = ck["np_rng"]
         gen.set_state(ck["torch_gen"])
         torch.set_rng_state(ck["torch_rng"])
@@ -240,29 +248,36 @@ def run_stage(
             {"model": model.state_dict(), "optim": opt.state_dict(), "step": step, "best": best,
              "ref_mpjpe": ref_mpjpe, "np_rng": rng.bit_generator.state, "torch_gen": gen.get_state(),
              "torch_rng": torch.get_rng_state(), "model_config": prof.model.model_dump(mode="json"),
-             "profile": prof_name, "stage": stage_no},
+             "profile": prof_name, "stage": stage_no, "minutes": minutes()},
             path,
         )
 
     t0 = time.monotonic()
+
+    def minutes() -> float:
+        return minutes_before + (time.monotonic() - t0) / 60.0
+
+    def progress() -> float:
+        return max(step / st.steps, minutes() / st.time_budget_minutes)
+
     model.train()
     bar = tqdm(total=st.steps, initial=step, desc=f"{prof_name} stage {stage_no}", mininterval=5.0)
     try:
-        while step < st.steps:
+        while progress() < 1.0:
+            prog = progress()
             for g in opt.param_groups:
-                g["lr"] = lr_at(step, st)
+                g["lr"] = lr_at(step, prog, st)
             windows = torch.from_numpy(sample_batch(train, prof, st.batch_size, rng))
-            loss, parts = stage_loss(model, st, windows, step, gen)
+            loss, parts = stage_loss(model, st, windows, prog, gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, st.clip_norm)
             opt.step()
             step += 1
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.4f}", **{k: f"{v:.4f}" for k, v in parts.items()})
-            done = step == st.steps
-            over = (time.monotonic() - t0) / 60.0 > st.max_minutes
-            if step % st.eval_every == 0 or done or over:
+            bar.set_postfix(refresh=False, loss=f"{float(loss):.4f}", **{k: f"{v:.4f}" for k, v in parts.items()})
+            done = progress() >= 1.0
+            if step % st.eval_every == 0 or done:
                 metrics = evaluate(model, valid)
                 ok = metrics["mpjpe_mm"] <= ref_mpjpe * (1 + st.max_mpjpe_increase)
                 score = metrics["mpjpe_mm"] if st.select_by == "mpjpe" else metrics["nll"]
@@ -270,13 +285,14 @@ def run_stage(
                     best = {"score": score, "step": step, **metrics}
                     save(out / "best.pt")
                 save(last_path)
-                log.info("step %d lr %.2e val %s best %s", step, lr_at(step, st), metrics, best)
-            if over:
-                log.warning("stage %d stopped at step %d: max_minutes %.0f reached", stage_no, step, st.max_minutes)
-                break
+                log.info("step %d progress %.3f lr %.2e val %s best %s", step, progress(),
+                         lr_at(step, progress(), st), metrics, best)
+        if step < st.steps:
+            log.warning("stage %d: time budget %.0f min bound at step %d of %d (machine load)",
+                        stage_no, st.time_budget_minutes, step, st.steps)
     finally:
         bar.close()
     (out / "result.json").write_text(json.dumps({"best": best, "steps": step,
-                                                 "minutes": (time.monotonic() - t0) / 60.0}, indent=1))
-    log.info("stage %d done in %.1f min, best %s", stage_no, (time.monotonic() - t0) / 60.0, best)
+                                                 "minutes": minutes()}, indent=1))
+    log.info("stage %d done in %.1f min, best %s", stage_no, minutes(), best)
     return out / "best.pt"

@@ -1,0 +1,256 @@
+"""bench-ood: SLU_mot vs simple OOD baselines on H3.6M (writes bench/results/ood.json).
+
+ID: S5 deployment windows (the test subject) through the simulated triangulation chain; tau of every
+detector is its conformal (1 - eps_OOD) quantile on held-out S11 windows (the same for all, so the
+false-alarm rates are comparable). OOD sets built from the same S5 windows:
+(i) time-shuffled input frames (the vision paper's OOD set), (ii) noisy inputs (extra iid 5 cm
+position noise the covariances do not report), (iii) a held-out motion type: S5 played back at 3x
+speed (H3.6M has no running; the model trained on all 15 actions, so no real action is held out).
+Detectors: SLU (paper formula, folded online path), SLU sketch-space residual, the unsketched dense
+low-rank score at the same k (isolates the sketch), ||J||^2 alone, predicted-covariance magnitude
+(trace of the predicted Sigma at the reduced step/joints), readout-feature Mahalanobis.
+``python -m bench.bench_ood [--n-test 1000]``; S5 is subsampled (seeded) to keep it a few minutes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.stats import rankdata
+
+from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
+from services.motion.model import WorldPredictor
+from services.motion.ood_threshold import OodThreshold, conformal_quantile
+from services.motion.reduced_model import MotionReducedModel
+from services.motion.slu import SluBasis, SluScorer, build_basis, jacobian, peak_rss_mb, sha256_file
+from services.motion.slu_motion import (
+    CAL_SUBJECTS,
+    DEFAULT_BASIS_PATH,
+    EPS_OOD,
+    GGN_SUBJECTS,
+    TEST_SUBJECTS,
+    batches_of,
+    build,
+    build_slu_scorer,
+    calibrate,
+    estimated_inputs,
+    sample_windows,
+)
+
+RESULTS = Path(__file__).resolve().parent / "results" / "ood.json"
+CACHE = Path(__file__).resolve().parents[1] / "runs" / "slu"
+NOISE_M = 0.05
+SPEEDUP = 3
+
+Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def auroc(id_scores: np.ndarray, ood_scores: np.ndarray) -> float:
+    """P(OOD score > ID score) (Mann-Whitney; ties count 1/2); OOD is the positive class."""
+    ranks = rankdata(np.concatenate([id_scores, ood_scores]))
+    n0, n1 = len(id_scores), len(ood_scores)
+    return float((ranks[n0:].sum() - n1 * (n1 + 1) / 2) / (n0 * n1))
+
+
+def fpr_at_tpr(id_scores: np.ndarray, ood_scores: np.ndarray, tpr: float = 0.95) -> float:
+    thr = np.quantile(ood_scores, 1.0 - tpr)
+    return float((id_scores >= thr).mean())
+
+
+def shuffled(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return np.stack([w[rng.permutation(w.shape[0])] for w in obs])
+
+
+def ensure_artefacts(model_path: Path, basis_path: Path, rebuild: bool) -> None:
+    """Build + calibrate the shipped SLU_mot artefacts if absent or made for another model."""
+    ok = basis_path.is_file() and not rebuild
+    if ok:
+        meta = SluBasis.load(basis_path).hyper
+        ok = meta.get("motion_model_sha256") == sha256_file(model_path)
+    tau_path = basis_path.with_name(basis_path.stem + "_tau.json")
+    if not ok:
+        print(f"building SLU_mot basis {basis_path} for {model_path} (offline, once)")
+        build(model_path, basis_path, n=2000, k=100, s=10000, seed=0)
+    if not ok or not tau_path.is_file():
+        calibrate(model_path, basis_path, tau_path, n=2000, seed=0)
+
+
+def latency_ms(fn: Callable[[np.ndarray, np.ndarray], float], poses: np.ndarray, covs: np.ndarray) -> dict[str, float]:
+    for i in range(5):
+        fn(poses[i], covs[i])
+    ts = []
+    for i in range(len(poses)):
+        t0 = time.perf_counter()
+        fn(poses[i], covs[i])
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return {"p50": float(np.percentile(ts, 50)), "p99": float(np.percentile(ts, 99))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", type=Path, default=Path(os.environ.get("HRC_MOTION_MODEL") or DEFAULT_MODEL_PATH))
+    ap.add_argument("--basis", type=Path, default=DEFAULT_BASIS_PATH)
+    ap.add_argument("--n-test", type=int, default=1000, help="S5 windows per set (seeded subsample)")
+    ap.add_argument("--n-cal", type=int, default=2000, help="S11 calibration windows")
+    ap.add_argument("--rebuild", action="store_true")
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    t_start = time.perf_counter()
+    ensure_artefacts(args.model, args.basis, args.rebuild)
+    online = build_slu_scorer(args.model, args.basis)
+    basis = online.scorer.basis
+    tau_art = online.tau
+    core = load_model(args.model)
+    rm = online.model
+    k_in = core.cfg.k_in
+
+    # ---------------------------------------------------------------- data
+    cal_obs = sample_windows(CAL_SUBJECTS, args.n_cal, 0 + 7, k_in)  # = calibrate()'s windows
+    cal = estimated_inputs(cal_obs, 0 + 7)
+    long = sample_windows(TEST_SUBJECTS, args.n_test, 11, k_in * SPEEDUP)
+    test_obs = long[:, -k_in:]
+    rng = np.random.default_rng(5)
+    sets: dict[str, Inputs] = {
+        "id": estimated_inputs(test_obs, 21),
+        "shuffled": estimated_inputs(shuffled(test_obs, rng), 22),
+        "heldout_fast3x": estimated_inputs(np.ascontiguousarray(long[:, ::SPEEDUP]), 24),
+    }
+    noisy = estimated_inputs(test_obs, 23)
+    gen = torch.Generator().manual_seed(25)
+    sets["noisy"] = (noisy[0] + NOISE_M * torch.randn(noisy[0].shape, generator=gen), noisy[1], noisy[2])
+
+    # ---------------------------------------------------------------- detectors
+    dense_path = CACHE / f"slu_mot_dense_{sha256_file(args.model)[:12]}_k{basis.hyper['k']}.pt"
+    if not dense_path.is_file():
+        print(f"building the dense (identity-sketch) oracle basis at k={basis.hyper['k']} -> {dense_path}")
+        ggn = estimated_inputs(sample_windows(GGN_SUBJECTS, basis.hyper["n_ggn"], basis.hyper["seed"], k_in),
+                               basis.hyper["seed"])
+        build_basis(rm, batches_of(rm, ggn), k=basis.hyper["k"], s=None, seed=basis.hyper["seed"],
+                    extra={"motion_model_sha256": sha256_file(args.model)}).save(dense_path)
+    dense = SluScorer(rm, SluBasis.load(dense_path))
+    sketched = online.scorer
+
+    ggn_in = estimated_inputs(sample_windows(GGN_SUBJECTS, 2000, 3, k_in), 3)
+    z_train = torch.cat([rm.readout_features(b[0]) for b in batches_of(rm, ggn_in)]).double().numpy()
+    mu = z_train.mean(0)
+    prec = np.linalg.inv(np.cov(z_train, rowvar=False) + 1e-6 * np.eye(z_train.shape[1]))
+    wp = WorldPredictor(core).eval()
+    step, sel = rm.step, list(rm.joints)
+
+    def all_scores(x: Inputs) -> dict[str, np.ndarray]:
+        out: dict[str, list[np.ndarray]] = {k: [] for k in
+                                            ("slu_mot", "slu_mot_residual", "dense_le", "jac_norm", "cov_trace",
+                                             "mahalanobis")}
+        for lo in range(0, int(x[0].shape[0]), 128):
+            xb = tuple(t[lo:lo + 128] for t in x)
+            batch = rm.prepare(*xb)
+            jac = jacobian(rm, batch)
+            out["slu_mot"].append(sketched.score_jacobian(jac, "paper").double().numpy())
+            out["slu_mot_residual"].append(sketched.score_jacobian(jac, "residual").double().numpy())
+            out["dense_le"].append(dense.score_jacobian(jac, "paper").double().numpy())
+            out["jac_norm"].append(jac.square().sum((1, 2)).double().numpy())
+            with torch.no_grad():
+                _, sig = wp(*xb)
+            out["cov_trace"].append(torch.diagonal(sig[:, step, sel], dim1=-2, dim2=-1).sum((1, 2)).double().numpy())
+            d = rm.readout_features(batch[0]).double().numpy() - mu
+            out["mahalanobis"].append(np.einsum("bi,ij,bj->b", d, prec, d))
+        return {k: np.concatenate(v) for k, v in out.items()}
+
+    t0 = time.perf_counter()
+    scores = {name: all_scores(x) for name, x in [("cal", cal)] + list(sets.items())}
+    score_s = time.perf_counter() - t0
+
+    # ---------------------------------------------------------------- latency (one window, one thread)
+    lp = cal[0][:200].numpy().astype(np.float64)
+    lc = cal[1][:200].numpy().astype(np.float64)
+
+    def cov_trace_online(p: np.ndarray, c: np.ndarray) -> float:
+        with torch.inference_mode():
+            _, sig = wp(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
+        return float(torch.diagonal(sig[0, step, sel], dim1=-2, dim2=-1).sum())
+
+    def maha_online(p: np.ndarray, c: np.ndarray) -> float:
+        with torch.inference_mode():
+            b = rm.prepare(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
+        d = rm.readout_features(b[0]).double().numpy()[0] - mu
+        return float(d @ prec @ d)
+
+    def sketch_online(p: np.ndarray, c: np.ndarray) -> float:
+        with torch.inference_mode():
+            b = rm.prepare(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
+        return float(sketched.score_jacobian(jacobian(rm, b), "sketch")[0])
+
+    lat = {"slu_mot": latency_ms(online, lp, lc), "slu_mot_sketch_path": latency_ms(sketch_online, lp[:50], lc[:50]),
+           "cov_trace": latency_ms(cov_trace_online, lp, lc), "mahalanobis": latency_ms(maha_online, lp, lc)}
+
+    # ---------------------------------------------------------------- metrics
+    res: dict[str, object] = {}
+    for det in scores["cal"]:
+        tau = conformal_quantile(scores["cal"][det], EPS_OOD)
+        idv = scores["id"][det]
+        r: dict[str, object] = {"tau": tau, "false_alarm_rate": float((idv > tau).mean())}
+        for ood in ("shuffled", "noisy", "heldout_fast3x"):
+            o = scores[ood][det]
+            key = ood.split("_")[0]
+            r[f"auroc_{key}"] = auroc(idv, o)
+            r[f"fpr95_{key}"] = fpr_at_tpr(idv, o)
+            r[f"tpr_at_tau_{key}"] = float((o > tau).mean())
+        if det in lat:
+            r["latency_ms_p50"] = lat[det]["p50"]
+            r["latency_ms_p99"] = lat[det]["p99"]
+        res[det] = r
+    res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
+    res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
+    res["slu_mot"]["negative_score_fraction_id"] = float((scores["id"]["slu_mot"] < 0).mean())  # type: ignore[index]
+    res["sketch_vs_dense_pearson"] = float(np.corrcoef(
+        np.concatenate([scores[k]["slu_mot"] for k in sets]), np.concatenate([scores[k]["dense_le"] for k in sets]))[0, 1])
+    res["residual_vs_dense_pearson"] = float(np.corrcoef(
+        np.concatenate([scores[k]["slu_mot_residual"] for k in sets]),
+        np.concatenate([scores[k]["dense_le"] for k in sets]))[0, 1])
+    hyper = basis.hyper
+    res["basis"] = {k: hyper.get(k) for k in ("p", "k", "k_kept", "s", "n_ggn", "sketch", "seed", "build_seconds",
+                                              "peak_rss_mb_during_build", "motion_model")}
+    res["basis"]["memory_mb_u_s"] = basis.u_s.size * 4 / 2**20  # type: ignore[index]
+    res["basis"]["memory_mb_folded_online"] = online.scorer.a.numel() * 4 / 2**20  # type: ignore[index]
+    res["setup"] = {
+        "eps_ood": EPS_OOD, "n_cal": int(len(scores["cal"]["slu_mot"])), "n_test_per_set": int(args.n_test),
+        "calibration": f"{CAL_SUBJECTS} windows through simulate_estimated_inputs",
+        "id_test": f"{TEST_SUBJECTS} seeded subsample of {args.n_test} stride-1 windows (of all S5 windows)",
+        "ood_sets": {"shuffled": "input frames randomly permuted", "noisy": f"+{NOISE_M} m iid position noise",
+                     "heldout": f"S5 played back {SPEEDUP}x faster (held-out motion type)"},
+        "model": str(args.model), "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                                             "torch 1 thread, shared with training",
+        "score_seconds": round(score_s, 1), "bench_seconds": round(time.perf_counter() - t_start, 1),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=2) + "\n")
+
+    print(f"bench-ood ({args.model.name}; S5 subsample {args.n_test} windows/set, S11 n_cal "
+          f"{res['setup']['n_cal']}, eps_OOD {EPS_OOD})")  # type: ignore[index]
+    print(f"{'detector':18s} {'AUROC shuf':>10s} {'AUROC noisy':>11s} {'AUROC 3x':>9s} {'FPR95 shuf':>10s} "
+          f"{'false alarm':>11s} {'p50 ms':>7s}")
+    for det, r in res.items():
+        if not isinstance(r, dict) or "auroc_shuffled" not in r:
+            continue
+        p50 = r.get("latency_ms_p50")
+        print(f"{det:18s} {r['auroc_shuffled']:10.3f} {r['auroc_noisy']:11.3f} {r['auroc_heldout']:9.3f} "
+              f"{r['fpr95_shuffled']:10.3f} {r['false_alarm_rate']:11.3f} {'' if p50 is None else f'{p50:7.2f}'}")
+    b = res["basis"]
+    print(f"sketched vs dense Pearson {res['sketch_vs_dense_pearson']:.4f} (residual {res['residual_vs_dense_pearson']:.4f}); "
+          f"basis p={b['p']} k={b['k']} kept={b['k_kept']} s={b['s']} n={b['n_ggn']} built in {b['build_seconds']} s, "  # type: ignore[index]
+          f"peak RSS {b['peak_rss_mb_during_build']} MB; U_S {b['memory_mb_u_s']:.1f} MB")  # type: ignore[index]
+    print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

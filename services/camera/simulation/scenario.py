@@ -1,0 +1,153 @@
+"""Named, scripted HRC scenarios: what each simulated person does, as a list of phases.
+
+Positions are given in a person's *approach frame*: origin at the robot base, x towards where the
+person starts (rotated by ``azimuth_deg`` about z into the world). Distances are from the robot
+base. A person's script loops; the simulator appends the walk back to the start (see
+``scripted.py``), so every script only says the interesting part. Add a scenario by adding an entry
+to :data:`SCENARIOS`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+PhaseKind = Literal["stand", "walk", "reach", "hold", "retract", "turn", "step_back"]
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One scripted phase. Only the fields its ``kind`` uses matter:
+
+    stand/hold: ``duration`` s; walk: to ``distance`` m from the robot at cruise ``speed`` m/s
+    (turning first if needed); step_back: ``distance`` m backwards at ``speed``; reach: wrist of
+    ``arm`` to ``target`` (approach frame, m) with peak wrist speed ``speed`` (minimum-jerk);
+    retract: wrist back to rest at peak ``speed``; turn: ``angle_deg`` (left positive) at peak
+    ``rate_dps`` deg/s."""
+
+    kind: PhaseKind
+    duration: float = 0.0
+    speed: float = 0.0
+    distance: float = 0.0
+    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    arm: Literal["l", "r"] = "r"
+    angle_deg: float = 0.0
+    rate_dps: float = 90.0
+
+
+def stand(duration: float) -> Phase:
+    return Phase("stand", duration=duration)
+
+
+def walk(distance: float, speed: float) -> Phase:
+    return Phase("walk", distance=distance, speed=speed)
+
+
+def step_back(distance: float, speed: float) -> Phase:
+    return Phase("step_back", distance=distance, speed=speed)
+
+
+def reach(target: tuple[float, float, float], speed: float, arm: Literal["l", "r"] = "r") -> Phase:
+    return Phase("reach", target=target, speed=speed, arm=arm)
+
+
+def hold(duration: float) -> Phase:
+    return Phase("hold", duration=duration)
+
+
+def retract(speed: float) -> Phase:
+    return Phase("retract", speed=speed)
+
+
+def turn(angle_deg: float, rate_dps: float = 90.0) -> Phase:
+    return Phase("turn", angle_deg=angle_deg, rate_dps=rate_dps)
+
+
+@dataclass(frozen=True)
+class HumanScript:
+    """One person: start ``start_distance`` m from the robot along ``azimuth_deg`` (world, from +x),
+    stature ``height`` m, script ``phases``, starting ``time_offset_s`` into its loop."""
+
+    phases: tuple[Phase, ...]
+    start_distance: float = 3.0
+    azimuth_deg: float = 0.0
+    height: float = 1.75
+    time_offset_s: float = 0.0
+    return_speed: float = 1.2
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named scenario: the people in the cell (ids ``h0``, ``h1``, ... in this order) and the cap on
+    every joint's speed (m/s), which the simulator enforces by slowing its script down locally.
+
+    The seed jitters stature (±3 %), start azimuth (±``azimuth_jitter_deg``), start distance
+    (±``distance_jitter_m``), reach targets (±5 cm) and stand/hold durations (±20 %)."""
+
+    name: str
+    humans: tuple[HumanScript, ...]
+    speed_cap_mps: float = 2.0
+    azimuth_jitter_deg: float = 10.0
+    distance_jitter_m: float = 0.2
+    description: str = ""
+    tags: tuple[str, ...] = field(default_factory=tuple)
+
+
+# Workspace point the default reach goes for: 0.45 m from the base towards the person, 1.0 m high.
+_REACH_TARGET = (0.45, 0.10, 1.0)
+
+_APPROACH_REACH = HumanScript(phases=(
+    stand(1.0),
+    walk(distance=0.95, speed=1.2),
+    reach(_REACH_TARGET, speed=2.0, arm="r"),
+    hold(1.0),
+    retract(speed=1.5),
+    turn(90.0),
+    turn(-90.0),
+    step_back(distance=0.8, speed=0.8),
+    stand(0.8),
+))
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario(
+            "approach_reach", (_APPROACH_REACH,),
+            description="walk towards the robot, reach into the workspace with the right arm, "
+                        "turn, step back, walk back to the start (the foundation's HRC scenario)",
+        ),
+        Scenario(
+            "walk_toward_1p6", (HumanScript(phases=(stand(1.0), walk(0.9, 1.6), stand(1.5))),),
+            description="walk straight towards the robot at 1.6 m/s (ISO 13855 walking speed)",
+        ),
+        Scenario(
+            "reach_2p0",
+            (HumanScript(start_distance=1.0, phases=(
+                stand(1.0), reach(_REACH_TARGET, 2.0), hold(0.5), retract(2.0),
+                stand(1.0), reach((0.40, -0.15, 1.15), 2.0), hold(0.5), retract(2.0),
+            )),),
+            description="stand near the robot and reach into the workspace at 2.0 m/s peak wrist speed",
+        ),
+        Scenario(
+            "sprint_2p5", (HumanScript(start_distance=4.0, phases=(stand(1.0), walk(1.0, 2.5), stand(1.0))),),
+            speed_cap_mps=3.0,
+            description="run towards the robot at 2.5 m/s (exceeds the ISO walking speed; joints capped at 3 m/s)",
+        ),
+        Scenario(
+            "two_person",
+            (
+                _APPROACH_REACH,
+                HumanScript(azimuth_deg=40.0, start_distance=3.2, time_offset_s=3.0, phases=(
+                    stand(2.0), walk(1.4, 1.0), stand(2.0), step_back(0.6, 0.6), stand(1.0),
+                )),
+            ),
+            description="h0 does approach_reach; h1 approaches from 40 deg to 1.4 m, waits, steps back",
+        ),
+    )
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(sorted(SCENARIOS))}") from None

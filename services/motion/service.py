@@ -1,0 +1,272 @@
+"""The motion service: pose3d in, Algorithm 1 per person, prediction + occupancy out, every tick.
+
+One tick per pose3d message. A watchdog runs the OOD branch when no pose3d arrived for
+``watchdog_periods / rate_hz`` (60 ms at 25 Hz) and then once per period while the input stays
+silent, so a dead upstream makes the sets grow (ISO anchor ageing) and finally invalid, never frozen.
+Rejected input (malformed, wrong shape, NaN, stale, out of order) is counted by the Inbox and is
+simply missing here. Tick stamps: the capture stamp of the pose; a watchdog tick takes the nominal
+capture time last + 1/rate; a pose that arrives after the watchdog already used its slot keeps the
+later tick stamp (its own capture stamp anchors the ISO sets, so the sets stay sound).
+"""
+from __future__ import annotations
+
+import collections
+import importlib
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from services.motion.config import MotionSettings
+from services.motion.constant_velocity import ConstantVelocityPredictor
+from services.motion.iso13855 import Anchor, Iso13855Sets
+from services.motion.occupancy_builder import ArtefactRadii, RadiusModel, occupancy_message, predicted_sets
+from services.motion.pipeline import Algorithm1, MotionOODScore, StepResult
+from services.motion.predictor import Predictor
+from shared import keys
+from shared.codec import encode
+from shared.inbox import Inbox, Received
+from shared.joints import NUM_JOINTS
+from shared.messages import MotionPrediction, Pose3D
+from shared.service import ServiceContext
+from shared.zenoh_session import safety_publisher
+
+WILDCARD = "*"
+MAX_CATCH_UP_TICKS = 50  # watchdog ticks run back-to-back at most (a stalled process skips the rest)
+
+
+def _load_object(spec: str) -> Callable[..., object]:
+    mod, _, attr = spec.partition(":")
+    if not mod or not attr:
+        raise ValueError(f"{spec!r} is not 'package.module:factory'")
+    return getattr(importlib.import_module(mod), attr)
+
+
+def make_predictor(s: MotionSettings) -> Predictor:
+    """f_mot by name; the learned model is imported only when asked for (ISO runs without torch)."""
+    if s.predictor == "constant_velocity":
+        pred: Predictor = ConstantVelocityPredictor(s.k_in, s.k_pred, s.dt, s.cv_window, s.cv_accel_psd)
+    elif s.predictor == "learned":
+        from services.motion.learned_predictor import load_predictor
+
+        pred = load_predictor(s.model_path or None)
+    else:
+        pred = _load_object(s.predictor)(s)  # type: ignore[assignment]
+    if (pred.k_in, pred.k_pred) != (s.k_in, s.k_pred) or not math.isclose(pred.dt, s.dt, rel_tol=1e-6):
+        raise ValueError(f"predictor {pred.name} has k_in={pred.k_in} k_pred={pred.k_pred} dt={pred.dt}; "
+                         f"settings say k_in={s.k_in} k_pred={s.k_pred} dt={s.dt}: set --k-in/--k-pred/--rate-hz")
+    # Probe once: shapes are checked at start, and lazy initialisation happens before the first tick.
+    probe = np.zeros((s.k_in, NUM_JOINTS, 3))
+    means, covs = pred.predict(probe, np.broadcast_to(np.eye(3) * 1e-4, (s.k_in, NUM_JOINTS, 3, 3)).copy())
+    if np.shape(means) != (s.k_pred, NUM_JOINTS, 3) or np.shape(covs) != (s.k_pred, NUM_JOINTS, 3, 3):
+        raise ValueError(f"predictor {pred.name} returned shapes {np.shape(means)} / {np.shape(covs)}")
+    return pred
+
+
+def make_slu(s: MotionSettings) -> MotionOODScore | None:
+    """SLU_mot hook: 'package.module:factory', factory(settings) -> callable(H poses, H covs) -> score."""
+    return _load_object(s.slu)(s) if s.slu else None  # type: ignore[return-value]
+
+
+def make_radius_model(s: MotionSettings, predictor: Predictor) -> RadiusModel | None:
+    """Conformal radii from the calibration artefact, refused unless it was made for this predictor:
+    with ``model_path`` the artefact's model sha256 must match the file, else its model_id the
+    predictor's name (a mis-calibrated set must never be published)."""
+    if s.mode != "conformal":
+        return None
+    model = ArtefactRadii(s.calibration_path, s.model_path or None)
+    art = model.artefact
+    if not s.model_path and art.model_id != predictor.name:
+        raise ValueError(f"calibration {model.calibration_id} is for model {art.model_id!r}, the predictor is "
+                         f"{predictor.name!r}: recalibrate, or give --model-path to check by file hash")
+    k = art.alpha_array().shape[0]
+    if k != s.k_pred or not math.isclose(art.dt_s, s.dt, rel_tol=1e-6):
+        raise ValueError(f"calibration {model.calibration_id} has K_P={k} dt={art.dt_s}, settings "
+                         f"k_pred={s.k_pred} dt={s.dt}")
+    return model
+
+
+def pose_is_valid(msg: Pose3D, max_var: float) -> bool:
+    """v_k = 1 only for a non-OOD pose with joints whose variances are within bounds."""
+    if msg.ood or msg.joints is None or msg.covs is None:
+        return False
+    return bool(np.diagonal(msg.covs, axis1=-2, axis2=-1).max() <= max_var)
+
+
+@dataclass
+class Track:
+    """Algorithm 1, ISO anchor and tick clock of one person."""
+
+    human: str
+    alg: Algorithm1
+    pub_pred: zenoh.Publisher
+    pub_occ: zenoh.Publisher
+    deadline: float  # monotonic time of the next watchdog tick
+    anchor: Anchor | None = None
+    last_stamp: float | None = None
+    seq: int = 0
+
+
+@dataclass
+class Stats:
+    latency_ms: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=2000))
+    compute_ms: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=2000))
+    ticks: int = 0
+    last_ticks: int = 0
+    last_log: float = field(default_factory=time.monotonic)
+
+
+class MotionService:
+    """Owns the inbox, the tracks and the publishers; :meth:`run` loops until ``ctx.stop``."""
+
+    def __init__(self, ctx: ServiceContext[MotionSettings]) -> None:
+        self.ctx = ctx
+        self.s = s = ctx.settings
+        self.log: logging.Logger = ctx.log
+        self.counters = ctx.counters
+        self.predictor = make_predictor(s)
+        self.slu = make_slu(s)
+        self.radius_model = make_radius_model(s, self.predictor)
+        self.iso = Iso13855Sets(s.v_max, s.k_pred, s.dt, chi2_level=s.meas_chi2_level,
+                                r_min=s.meas_radius_min_m, max_anchor_age_s=s.max_anchor_age_s)
+        self.model_id = self.predictor.name if s.mode == "conformal" else "iso13855"
+        self.wildcard = WILDCARD in s.humans
+        self.tracks: dict[str, Track] = {}
+        self.stats = Stats()
+        self.inbox: Inbox[Pose3D] = Inbox(ctx.session, keys.ALL_POSE3D, Pose3D, ctx.counters,
+                                          max_age_s=s.max_pose_age_s, queue=s.queue, name="pose3d",
+                                          logger=ctx.log)
+        now = time.monotonic()
+        for h in s.humans:
+            if h != WILDCARD:
+                self._track(h, now)
+        self.log.info("start predictor=%s mode=%s humans=%s K_I=%d K_P=%d N_req=%d watchdog=%.0f ms v_max=%.2f",
+                      self.predictor.name, s.mode, s.humans, s.k_in, s.k_pred, s.n_req, 1e3 * s.watchdog_s, s.v_max)
+
+    def _track(self, human: str, now: float) -> Track:
+        t = Track(human, Algorithm1(self.predictor, self.s.n_req, slu=self.slu, tau_mot=self.s.tau_mot),
+                  safety_publisher(self.ctx.session, keys.prediction(human)),
+                  safety_publisher(self.ctx.session, keys.occupancy(human)),
+                  deadline=now + self.s.watchdog_s)
+        self.tracks[human] = t
+        return t
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> None:
+        next_stats = time.monotonic() + self.s.stats_every_s
+        try:
+            while not self.ctx.stop.is_set():
+                now = time.monotonic()
+                wake = min([t.deadline for t in self.tracks.values()] + [now + 0.05, next_stats])
+                rec = self.inbox.get(max(wake - now, 0.0))
+                while rec is not None:  # drain first: a queued pose must not lose its slot to the watchdog
+                    self.on_pose(rec)
+                    rec = self.inbox.get(0.0)
+                self.watchdog(time.monotonic())
+                if time.monotonic() >= next_stats:
+                    self.log_stats()
+                    next_stats += self.s.stats_every_s
+        finally:
+            self.log_stats()
+            self.inbox.undeclare()
+
+    def on_pose(self, rec: Received[Pose3D]) -> None:
+        msg = rec.msg
+        if keys.chunk(rec.key, 2) != msg.human:
+            self.counters.reject("key", rec.key, f"payload human {msg.human!r}", self.log)
+            return
+        track = self.tracks.get(msg.human)
+        if track is None:
+            if not self.wildcard:
+                self.counters.inc("ignored.pose3d")
+                return
+            track = self._track(msg.human, rec.t_rx_mono)
+            self.log.info("tracking human %s", msg.human)
+        stamp = msg.stamp
+        if track.last_stamp is not None:
+            n = round((stamp - track.last_stamp) * self.s.rate_hz)
+            for _ in range(1, min(n, MAX_CATCH_UP_TICKS)):  # frames that never arrived
+                self.tick(track, track.last_stamp + self.s.dt, None, None, False, None, publish=False)
+                self.counters.inc("ticks.gap")
+            if stamp < track.last_stamp:  # the watchdog already used this frame's slot
+                self.counters.inc("late.pose3d")
+            stamp = max(stamp, track.last_stamp)
+        valid = pose_is_valid(msg, self.s.max_joint_var_m2)
+        if valid:  # the ISO anchor: last measured pose at its own capture stamp
+            track.anchor = self.iso.anchor(msg.joints, msg.covs, msg.stamp)
+        else:
+            self.counters.inc("pose3d.ood")
+        self.tick(track, stamp, msg.joints, msg.covs, valid, rec.t_rx_mono)
+        track.deadline = rec.t_rx_mono + self.s.watchdog_s
+
+    def watchdog(self, now: float) -> None:
+        for track in self.tracks.values():
+            n = 0
+            while track.deadline <= now and n < MAX_CATCH_UP_TICKS:
+                stamp = time.time() if track.last_stamp is None else track.last_stamp + self.s.dt
+                self.tick(track, stamp, None, None, False, None)
+                self.counters.inc("ticks.watchdog")
+                track.deadline += self.s.dt
+                n += 1
+            if track.deadline <= now:
+                self.counters.inc("watchdog.skipped")
+                track.deadline = now + self.s.dt
+
+    # ------------------------------------------------------------------ one tick
+    def tick(self, track: Track, stamp: float, pose: np.ndarray | None, cov: np.ndarray | None,
+             valid: bool, t_rx_mono: float | None, publish: bool = True) -> StepResult:
+        t0 = time.monotonic()
+        res = track.alg.step(pose, cov, valid)
+        track.last_stamp = stamp
+        self.counters.inc("ticks")
+        self.counters.inc("ticks.accepted" if res.accepted else "ticks.shifted" if res.predicted else "ticks.filling")
+        if not publish:
+            return res
+        iso = self.iso.sets(stamp, track.anchor, NUM_JOINTS)
+        epsilon, cal_id, fallback, sets = None, "", False, iso
+        if self.radius_model is not None:
+            built = predicted_sets(iso, res.means, res.covs, self.radius_model, res.m_age)
+            sets, fallback = built.sets, built.fallback
+            epsilon, cal_id = self.radius_model.epsilon, self.radius_model.calibration_id
+        occ = occupancy_message(track.human, track.seq, stamp, sets, mode=self.s.mode, v_max=self.s.v_max,
+                                model_id=self.model_id, epsilon=epsilon, calibration_id=cal_id,
+                                fallback=fallback, ood=not (res.pose_valid and not res.motion_ood))
+        track.pub_occ.put(encode(occ))
+        t_pub = time.monotonic()
+        valid_slots = res.valid
+        pred = MotionPrediction(
+            seq=track.seq, stamp=stamp, human=track.human, dt=self.s.dt,
+            means=np.where(valid_slots[:, None, None], res.means, 0.0),
+            covs=np.where(valid_slots[:, None, None, None], res.covs, 0.0),
+            valid=valid_slots, accepted=res.accepted, pose_valid=res.pose_valid, motion_ood=res.motion_ood,
+            ood_score=res.score if res.score is not None and math.isfinite(res.score) else None,
+            predictor=self.predictor.name)
+        track.pub_pred.put(encode(pred))
+        track.seq += 1
+        self.counters.inc("published.occupancy")
+        self.counters.inc("published.prediction")
+        self.stats.ticks += 1
+        self.stats.compute_ms.append(1e3 * (time.monotonic() - t0))
+        if t_rx_mono is not None:
+            self.stats.latency_ms.append(1e3 * (t_pub - t_rx_mono))
+        return res
+
+    def log_stats(self) -> None:
+        st = self.stats
+        lat = np.fromiter(st.latency_ms, float) if st.latency_ms else np.zeros(1)
+        comp = np.fromiter(st.compute_ms, float) if st.compute_ms else np.zeros(1)
+        now = time.monotonic()
+        rate = (st.ticks - st.last_ticks) / max(now - st.last_log, 1e-9)
+        st.last_ticks, st.last_log = st.ticks, now
+        self.log.info(
+            "stats ticks=%d (%.1f/s) latency_ms rx->occupancy p50=%.2f p99=%.2f max=%.2f; tick_ms p50=%.2f "
+            "p99=%.2f; humans=%s", st.ticks, rate, np.percentile(lat, 50), np.percentile(lat, 99), lat.max(),
+            np.percentile(comp, 50), np.percentile(comp, 99), sorted(self.tracks))
+
+
+def run(ctx: ServiceContext[MotionSettings]) -> None:
+    MotionService(ctx).run()

@@ -1,0 +1,115 @@
+"""Path time scaling under jerk limits: one cycle toward a target path velocity, and the braking model
+(time-optimal stop of the path velocity sdot to rest along the current path).
+
+A profile is a list of constant-jerk phases (duration s, jerk 1/s^3) acting on the path state
+(s, sdot, sddot) with |sddot| <= A and |sdddot| <= J. A and J come from the joint limits
+(:func:`scaling_limits`), so every profile here keeps every joint within its v / a / jerk limits on
+any nominal path whose own peaks stay within the nominal limits. Braking is time-optimal for those
+A, J: jerk -J to -A (or the triangular peak), hold, jerk +J so that sdot and sddot reach 0 together."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+Phase = tuple[float, float]  # (duration s, jerk)
+
+
+@dataclass(frozen=True)
+class PathState:
+    s: float  # nominal time along the path (s)
+    sd: float  # path velocity (1 = nominal speed)
+    sdd: float  # path acceleration (1/s)
+
+
+@dataclass(frozen=True)
+class ScalingLimits:
+    A: float  # max |sddot| (1/s)
+    J: float  # max |sdddot| (1/s^2)
+
+
+def scaling_limits(v_nom: np.ndarray, a_nom: np.ndarray, j_nom: np.ndarray,
+                   a_lim: np.ndarray, j_lim: np.ndarray) -> ScalingLimits:
+    """Largest A, J keeping joint limits for sdot <= 1, given nominal peaks |q'| <= v_nom,
+    |q''| <= a_nom, |q'''| <= j_nom (per joint):
+      qdd  = q'' sd^2 + q' sdd                      -> a_nom + v_nom A <= a_lim
+      qddd = q''' sd^3 + 3 q'' sd sdd + q' sddd     -> j_nom + 3 a_nom A + v_nom J <= j_lim."""
+    A = float(np.min((a_lim - a_nom) / v_nom))
+    J = float(np.min((j_lim - j_nom - 3.0 * a_nom * A) / v_nom))
+    if A <= 0 or J <= 0:
+        raise ValueError(f"nominal limits leave no room for time scaling (A={A:.3g}, J={J:.3g})")
+    return ScalingLimits(A, J)
+
+
+def advance(state: PathState, dur: float, jerk: float) -> PathState:
+    """Exact integration of one constant-jerk phase."""
+    s, v, a = state.s, state.sd, state.sdd
+    return PathState(s + v * dur + a * dur**2 / 2 + jerk * dur**3 / 6, v + a * dur + jerk * dur**2 / 2, a + jerk * dur)
+
+
+def brake_phases(sd: float, sdd: float, lim: ScalingLimits) -> list[Phase]:
+    """Time-optimal phases from (sd, sdd) to rest (sd = sdd = 0)."""
+    A, J = lim.A, lim.J
+    sd, sdd = max(sd, 0.0), min(max(sdd, -A), A)
+    if sd <= 1e-12 and abs(sdd) <= 1e-12:
+        return []
+    if sdd < 0 and sd < sdd * sdd / (2 * J):
+        # Decelerating so hard that releasing at once still stops early: jerk +J until sdot = 0.
+        t = (-sdd - math.sqrt(max(sdd * sdd - 2 * J * sd, 0.0))) / J
+        return [(t, J)]
+    e = sd + sdd * sdd / (2 * J)  # = ap^2 / J + ap t2 (velocity budget of the three phases)
+    ap = A if e >= A * A / J else math.sqrt(J * e)
+    t1 = (sdd + ap) / J
+    t2 = max((e - ap * ap / J) / ap, 0.0) if ap > 0 else 0.0
+    t3 = ap / J
+    return [(p, j) for p, j in ((t1, -J), (t2, 0.0), (t3, J)) if p > 1e-12]
+
+
+def step_phases(state: PathState, target: float, dur: float, lim: ScalingLimits, substep: float = 1e-3) -> list[Phase]:
+    """Constant-jerk substeps over ``dur`` steering sdot toward ``target`` (bang-bang on sddot with a
+    look-ahead: ramp sddot back to 0 in time to land on the target)."""
+    phases: list[Phase] = []
+    st = state
+    n = max(1, round(dur / substep))
+    h = dur / n
+    for _ in range(n):
+        reach = st.sd + st.sdd * abs(st.sdd) / (2 * lim.J)  # sdot once sddot is ramped to 0
+        if reach < target - 1e-9:
+            a_goal = lim.A
+        elif reach > target + 1e-9:
+            a_goal = -lim.A
+        else:
+            a_goal = 0.0
+        jerk = min(max((a_goal - st.sdd) / h, -lim.J), lim.J)
+        nxt = advance(st, h, jerk)
+        if nxt.sd < 0:  # never drive backwards along the path: brake exactly instead
+            return phases + brake_phases(st.sd, st.sdd, lim)
+        phases.append((h, jerk))
+        st = nxt
+    return phases
+
+
+def sample(state: PathState, phases: list[Phase], t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s, sdot, sddot) at times t [N] (s after the profile's start); at rest after the last phase."""
+    t = np.asarray(t, dtype=float)
+    starts, states = [0.0], [state]
+    for dur, jerk in phases:
+        states.append(advance(states[-1], dur, jerk))
+        starts.append(starts[-1] + dur)
+    starts_a = np.asarray(starts)
+    idx = np.clip(np.searchsorted(starts_a, t, side="right") - 1, 0, len(phases))
+    s0 = np.array([x.s for x in states])[idx]
+    v0 = np.array([x.sd for x in states])[idx]
+    a0 = np.array([x.sdd for x in states])[idx]
+    jk = np.array([j for _, j in phases] + [0.0])[idx]
+    tau = t - starts_a[idx]
+    if phases:  # past the end: hold the final position at rest
+        end = idx == len(phases)
+        v0 = np.where(end, 0.0, v0)
+        a0 = np.where(end, 0.0, a0)
+    return (s0 + v0 * tau + a0 * tau**2 / 2 + jk * tau**3 / 6, v0 + a0 * tau + jk * tau**2 / 2, a0 + jk * tau)
+
+
+def duration(phases: list[Phase]) -> float:
+    return float(sum(d for d, _ in phases))

@@ -1,0 +1,85 @@
+"""Model: shapes, untrained == zero velocity, batch consistency, invariances, robustness."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from services.motion.model_config import MotionModelConfig
+from services.motion.model import DCTFormer, WorldPredictor
+
+
+def _inputs(b: int, j: int = 13, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    poses = torch.randn(b, 1, j, 3, generator=g) * 0.3 + 0.02 * torch.randn(b, 50, j, 3, generator=g).cumsum(1)
+    covs = 1e-4 * torch.eye(3).expand(b, 50, j, 3, 3).clone()
+    return poses, covs, torch.ones(b, 50)
+
+
+def _trained_like(cfg: MotionModelConfig) -> DCTFormer:
+    """Perturb every weight (incl. the zero-initialised output) so tests see a non-trivial map."""
+    torch.manual_seed(0)
+    model = DCTFormer(cfg)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return model.eval()
+
+
+def test_untrained_is_zero_velocity() -> None:
+    for j, canon in ((13, True), (22, False)):
+        model = DCTFormer(MotionModelConfig(num_joints=j, canonicalize=canon)).eval()
+        poses, covs, valid = _inputs(4, j)
+        mean, sig = WorldPredictor(model)(poses, covs, valid)
+        torch.testing.assert_close(mean, poses[:, -1:].expand_as(mean), atol=2e-6, rtol=0)
+        assert sig.shape == (4, 10, j, 3, 3)
+
+
+def test_shapes_triangular_spd_and_batch_consistency() -> None:
+    model = _trained_like(MotionModelConfig())
+    wp = WorldPredictor(model)
+    poses, covs, valid = _inputs(8)
+    with torch.no_grad():
+        mean, sig = wp(poses, covs, valid)
+        m1, s1 = wp(poses[3:4], covs[3:4], valid[3:4])
+        from services.motion.model import covariance_features
+
+        _, chol = model(poses, covariance_features(covs, valid))
+    assert mean.shape == (8, 10, 13, 3)
+    assert torch.all(torch.triu(chol, 1) == 0) and torch.all(torch.diagonal(chol, dim1=-2, dim2=-1) > 0)
+    assert torch.linalg.eigvalsh(sig.double()).min() > 0
+    torch.testing.assert_close(m1[0], mean[3], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(s1[0], sig[3], atol=1e-9, rtol=1e-4)
+
+
+def test_translation_invariance_and_yaw_equivariance() -> None:
+    model = _trained_like(MotionModelConfig())
+    wp = WorldPredictor(model)
+    poses, covs, valid = _inputs(2)
+    shift = torch.tensor([3.0, -2.0, 0.5])
+    a = math.radians(73.0)
+    rz = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    with torch.no_grad():
+        mean, sig = wp(poses, covs, valid)
+        mt, st = wp(poses + shift, covs, valid)
+        mr, sr = wp(poses @ rz.T, rz @ covs @ rz.T, valid)
+    torch.testing.assert_close(mt, mean + shift, atol=1e-4, rtol=0)
+    torch.testing.assert_close(st, sig, atol=1e-8, rtol=1e-3)
+    torch.testing.assert_close(mr, mean @ rz.T, atol=1e-4, rtol=0)
+    torch.testing.assert_close(sr, rz @ sig @ rz.T, atol=1e-8, rtol=1e-3)
+
+
+def test_extreme_inputs_are_finite() -> None:
+    model = _trained_like(MotionModelConfig())
+    wp = WorldPredictor(model)
+    poses, covs, valid = _inputs(3)
+    cases = [
+        (torch.zeros_like(poses), covs),
+        (poses + 10.0, covs),
+        (poses, torch.zeros_like(covs)),
+        (poses, 1.0 * torch.eye(3).expand_as(covs)),  # 1e6 mm²
+    ]
+    with torch.no_grad():
+        for p, c in cases:
+            mean, sig = wp(p, c, valid)
+            assert torch.isfinite(mean).all() and torch.isfinite(sig).all()
