@@ -110,3 +110,26 @@ services:
     environment:
       <<: *env
       HRC_ZENOH_USER: shield
+
+  # Live viewer (optional): `docker compose --profile viewer up`, then open ws://<host>:8765 in
+  # Foxglove. Record the raw wire instead with `command: ["python", "-m", "services.viewer", "record",
+  # "--out", "/out/wire.mcap"]` and a volume on /out.
+  viewer:
+    <<: *service
+    profiles: ["viewer"]
+    build: {context: ., dockerfile: services/viewer/Dockerfile}
+    image: hrc/viewer:latest
+    ports:
+      - "8765:8765"
+    env_file:
+      - {path: deploy/secrets/viewer.env, required: false}
+    healthcheck:
+      test: ["CMD", "python", "-m", "shared.healthcheck", "--service", "viewer"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
+    environment:
+      <<: *env
+      HRC_ZENOH_USER: viewer
+      HRC_VIEWER_HOST: 0.0.0.0

@@ -56,6 +56,7 @@ INPUTS_DOC = {"gt": "ground-truth poses (model's nominal input covariance)",
               "simulated": "estimated poses: virtual stereo + first-order covariance "
                            "(services/motion/training/estimated_inputs.py), seeded"}
 INPUTS_SUFFIX = {"gt": "", "simulated": "_estinputs"}
+SIM_RIG_BATCH = 64  # windows sharing one simulated stereo rig
 PAPER_ROWS = {"iso_1.6": (97.93, 0.191), "paper_eps0.01": (98.25, 0.017)}
 
 
@@ -120,8 +121,9 @@ def _windows(subject: str) -> tuple[WindowBank, np.ndarray, np.ndarray]:
         mids.append(mid)
     counts = [max(s.positions.shape[0] - (K_I + K_P) + 1, 0) for s in seqs]
     group = np.repeat([names.index(r) for r in recs], counts)
+    seq_phase = np.repeat([2 * i + s.phase for i, s in enumerate(seqs)], counts)  # sequence id * 2 + phase
     assert group.shape[0] == len(bank)
-    return bank, group, np.concatenate(mids, 0)
+    return bank, group, np.concatenate(mids, 0), seq_phase, np.array(names)
 
 
 def _simulated_inputs(obs: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -132,8 +134,9 @@ def _simulated_inputs(obs: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarra
     from services.motion.training.estimated_inputs import simulate_estimated_inputs
 
     gen = torch.Generator().manual_seed(seed)
-    noisy, covs, valid = simulate_estimated_inputs(torch.as_tensor(obs, dtype=torch.float32), gen)
-    return noisy.double().numpy(), covs.double().numpy(), valid.double().numpy()
+    parts = [simulate_estimated_inputs(torch.as_tensor(obs[i:i + SIM_RIG_BATCH], dtype=torch.float32), gen)
+             for i in range(0, obs.shape[0], SIM_RIG_BATCH)]  # one virtual rig per sub-batch
+    return tuple(torch.cat([p[i] for p in parts]).double().numpy() for i in range(3))  # type: ignore[return-value]
 
 
 def _cells(model: _Model, subject: str, chunk: int, max_windows: int | None, use_cache: bool,
@@ -141,18 +144,18 @@ def _cells(model: _Model, subject: str, chunk: int, max_windows: int | None, use
     """Per window, step, joint: ||d||, lambda_max(C), Mahalanobis score, log det C, ISO distance;
     per window and joint the step-0 measurement radius r_meas."""
     data_sha = cf.file_sha256(resolve_data_dir() / f"{subject}.npz")
-    key = hashlib.sha256(f"{model.name}|{model.sha256}|{data_sha}|{K_I}|{K_P}|{max_windows}|{inputs}|v4".encode()).hexdigest()[:16]
+    key = hashlib.sha256(f"{model.name}|{model.sha256}|{data_sha}|{K_I}|{K_P}|{max_windows}|{inputs}|v6".encode()).hexdigest()[:16]
     cache = CACHE_DIR / f"{subject}_{key}.npz"
     if use_cache and cache.is_file():
         with np.load(cache) as z:
             log.info("%s: cached cells %s", subject, cache.name)
             return {k: z[k] for k in z.files}
-    bank, group, mid_src = _windows(subject)
+    bank, group, mid_src, seq_phase, names = _windows(subject)
     n = len(bank) if max_windows is None else min(len(bank), max_windows)
     idx = np.arange(len(bank)) if n == len(bank) else np.linspace(0, len(bank) - 1, n).astype(np.int64)
     keys = ("dist", "lam", "maha", "logdet", "iso", "mid_dist", "mid_iso")
     out = {k: np.empty((n, K_P, len(JOINT_NAMES)), np.float32) for k in keys}
-    out["r_meas"] = np.full((n, len(JOINT_NAMES)), R_MEAS_M, np.float32)
+    out["r_meas"] = np.full((n, len(JOINT_NAMES)), R_MEAS_M)
     mid_offsets = np.arange(K_I - 1, K_I - 1 + K_P)  # truth 20 ms after the last pose and each step 1..K-1
     t0 = time.perf_counter()
     for s in range(0, n, chunk):
@@ -177,6 +180,8 @@ def _cells(model: _Model, subject: str, chunk: int, max_windows: int | None, use
         out["mid_iso"][s:s + chunk] = np.linalg.norm(mid - obs[:, -1:], axis=-1)
     log.info("%s: %d windows through %s in %.1f s", subject, n, model.name, time.perf_counter() - t0)
     out["group"] = group[idx]
+    out["seq_phase"] = seq_phase[idx]
+    out["recordings"] = names
     out["n_recordings"] = np.array(len(set(group[idx].tolist())))
     if use_cache:
         CACHE_DIR.mkdir(parents=True, exist_ok=True)
@@ -299,7 +304,7 @@ def evaluate(model: _Model, cal: dict, test: dict, eps_list: list[float], prefix
         weights = cf.fit_max_score_weights(a_cal[wfit], level=1 - eps)
         alpha_w = cf.calibrate_max_score(a_cal[wcal], eps, weights)
         n_half, rec_half = int(wcal.sum()), len(np.unique(cal["group"][wcal]))
-        rows[f"{prefix}maxscore_{tag}"] = _sphere_row(test, alpha_w, {
+        rows[f"{prefix}maxscore_{tag}"] = _sphere_row(test, alpha_w, {"_alpha": alpha_w.tolist(),
             **base, "calibrator": "max_score (weights on half the S11 recordings, alpha* on the other half)",
             "n_calibration_windows": n_half, "n_calibration_recordings": rec_half,
             "alpha_star": float((alpha_w / weights).mean()), "alpha_mean": float(alpha_w.mean())})
@@ -352,6 +357,38 @@ def iso_rows(test: dict) -> dict:
                                                 "n_windows": int(ok.sum())}}
         rows[f"iso_{v:.1f}"] = row
     return rows
+
+
+def aci_replay(test: dict, alpha: np.ndarray, eps: float, edges: np.ndarray | None = None) -> dict:
+    """Replay the adaptive conformal monitor (services/motion/aci.py) over every S5 recording in time
+    order (phase 0 windows, 25 Hz) with the given certified sets; the monitor never changes them."""
+    from services.motion.aci import ConformalMonitor
+
+    lam = test["lam"].astype(np.float64)
+    r = cf.select_alpha(alpha, lam, edges) * np.sqrt(lam)
+    step_scores = (test["dist"] / r).max(axis=2)  # [N, K]: worst joint per step
+    group, sp = test["group"], test["seq_phase"]
+    per_rec, flagged_total, n_total, episodes = {}, 0, 0, 0
+    starts = np.r_[0, np.nonzero(np.diff(sp) != 0)[0] + 1, sp.size]
+    for a, b in zip(starts[:-1], starts[1:]):
+        if sp[a] % 2:  # phase 1: the same motion 20 ms shifted, skipped
+            continue
+        g = int(group[a])
+        mon = ConformalMonitor(eps, K_P, DT, window=1000)
+        flags = []
+        for i in range(a, b):
+            mon.observe_scores((i - a) * DT, step_scores[i])
+            flags.append(mon.flag)
+        f = np.array(flags)
+        st = mon.status()
+        per_rec[str(test["recordings"][g])] = {"windows": int(b - a), "certified_miss_rate": float((step_scores[a:b] > 1).any(axis=1).mean()),
+                           "flagged_fraction": float(f.mean()), "adaptive_scale_final": max(st.adaptive_scale)}
+        flagged_total += int(f.sum())
+        n_total += int(b - a)
+        episodes += int((np.diff(np.r_[0, f.astype(int)]) == 1).sum())
+    return {"epsilon": eps, "window": 1000, "recordings": len(per_rec), "flagged_fraction": flagged_total / max(n_total, 1),
+            "flag_episodes": episodes, "per_recording": per_rec,
+            "note": "drift alarm only (long-run average guarantee); certified sets unchanged"}
 
 
 # --------------------------------------------------------------------------- report
@@ -419,6 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         cal = _cells(model, CAL_SUBJECT, args.chunk, args.max_windows, not args.no_cache, args.inputs)
         test = _cells(model, TEST_SUBJECT, args.chunk, args.max_windows, not args.no_cache, args.inputs)
         if not prefix:
+            test_main = test
             rows.update(iso_rows(test))
             meta = {"model": model.name, "model_sha256": model.sha256, "model_path": model.path,
                     "n_test_windows": int(test["dist"].shape[0]), "n_test_recordings": int(test["n_recordings"]),
@@ -426,6 +464,10 @@ def main(argv: list[str] | None = None) -> int:
                     "n_calibration_recordings": int(cal["n_recordings"])}
         rows.update(evaluate(model, cal, test, eps_list, prefix, artefacts=not args.no_artefacts
                              and args.max_windows is None, inputs=args.inputs))
+    main = next(k for k in ("maxscore_eps0.01",) if k in rows)
+    rows[main]["aci_monitor"] = aci_replay(test_main, np.asarray(rows[main]["_alpha"]), 0.01)
+    for row in rows.values():
+        row.pop("_alpha", None)
     order = ["paper_eps0.01", "maxscore_eps0.01", "paper_eps0.001", "maxscore_eps0.001", "iso_1.6", "iso_2.0"]
     rows = {k: rows[k] for k in order} | {k: v for k, v in rows.items() if k not in order}
     result = {

@@ -10,7 +10,9 @@ Measured from outside, as the robot executor sees the shield (deploy/probe.py, o
   supervisor restarts it after ``restart_delay_s``, as compose does; router: first token seen again),
   the link is restored (cut_link), or SIGCONT (hang_motion).
 - **time_to_recover_s** = first instant after *back* from which the executor may move (CONTINUE or
-  SLOW) for ``hold_s`` - *back* (worst over repetitions).
+  SLOW) for ``hold_s`` - *back* (worst over repetitions); ``time_to_first_move_s`` without the hold.
+- **_baseline**: STOP episodes in a fault-free window first (machine load, scripted scene), the
+  noise floor of these figures.
 With network namespaces (root) the components sit on three hosts (router / camera+pose2d /
 motion+shield); otherwise on loopback, where cut_link cannot be made and is reported as null.
 By default the robot's capsule is put outside the scripted person's path and scripted OOD events are
@@ -36,8 +38,10 @@ from deploy.probe import Span, first_moving, first_stop, timeline
 log = logging.getLogger("bench_faults")
 FAULTS = ("kill_camera", "kill_pose2d", "kill_motion", "kill_shield", "kill_router", "cut_link", "hang_motion")
 RESULTS = Path(__file__).resolve().parent / "results" / "faults.json"
-# The scripted person walks along +x from ~3 m to ~0.9 m from the base; this capsule is 3 m behind.
+# The scripted person walks along +x from ~3 m to ~0.9 m from the base; this static capsule is 3 m
+# behind the base (shield robot_model=workspace), so the cell itself never asks for STOP.
 CLEAR_WORKSPACE = "-3.0 -3.0 0.0 -3.0 -3.0 0.9 0.25"
+CLEAR_CELL_ENV = {"HRC_SHIELD_ROBOT_MODEL": "workspace", "HRC_SHIELD_WORKSPACE": CLEAR_WORKSPACE}
 STOP_BOUND_MS = 100.0
 RECOVER_BOUND_S = 2.0
 
@@ -105,10 +109,28 @@ def run_fault(dep: Deployment, fault: str, ns: argparse.Namespace) -> dict[str, 
         out["restart_after_s"] = info["t_restart"] - t_f
     t_rec = dep.wait_for(lambda: first_moving(spans(dep, t_back), t_back, ns.hold_s), ns.recover_timeout_s)
     out["time_to_recover_s"] = None if t_rec is None else max(t_rec - t_back, 0.0)
+    t_move = first_moving(spans(dep, t_back), t_back, 0.0)
+    out["time_to_first_move_s"] = None if t_move is None else max(t_move - t_back, 0.0)
     if t_rec is not None and info.get("t_restart"):
         out["time_to_recover_from_restart_s"] = t_rec - info["t_restart"]
     log.info("%s: %s", fault, {k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()})
     return out
+
+
+def baseline(dep: Deployment, seconds: float) -> dict[str, Any]:
+    """STOPs with no fault injected (load, scripted scene): the noise floor the fault figures sit on."""
+    t0 = time.time()
+    time.sleep(seconds)
+    sp = [x for x in spans(dep, t0) if x.t1 > t0]
+    stop_s = sum(min(x.t1, t0 + seconds) - max(x.t0, t0) for x in sp if x.state == "STOP")
+    episodes: dict[str, int] = {}
+    prev = "CONTINUE"
+    for x in sp:
+        if x.state == "STOP" and prev != "STOP":
+            r = x.reason.split(":")[0]
+            episodes[r] = episodes.get(r, 0) + 1
+        prev = x.state
+    return {"window_s": seconds, "stop_fraction": stop_s / seconds, "stop_episodes_by_reason": episodes}
 
 
 def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -139,11 +161,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--settle-timeout-s", type=float, default=60.0)
     p.add_argument("--return-timeout-s", type=float, default=30.0)
     p.add_argument("--recover-timeout-s", type=float, default=20.0)
+    p.add_argument("--baseline-s", type=float, default=20.0, help="fault-free window measured first")
     p.add_argument("--keep-cell", action="store_true", help="keep the default robot workspace and OOD events")
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--log-dir", type=Path, default=None)
     ns = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    exit_on_sigterm()
     faults = [f for f in ns.faults.split(",") if f]
     why_not = unavailable_reason() if ns.hosts != "loopback" else "loopback requested"
     if ns.hosts == "netns" and why_not:
@@ -152,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     log_dir = ns.log_dir or Path(tempfile.mkdtemp(prefix="bench_faults_"))
     env, args = {}, {}
     if not ns.keep_cell:
-        env["HRC_SHIELD_WORKSPACE"] = CLEAR_WORKSPACE
+        env.update(CLEAR_CELL_ENV)
         args["pose2d"] = ["--ood-rate", "0"]
     lab = Lab(["r", "a", "b"]) if use_lab else None
     port = 7447 if use_lab else _free_port()
@@ -165,6 +189,10 @@ def main(argv: list[str] | None = None) -> int:
                          restart_delay_s=ns.restart_delay_s, probe_streams="cmd,occ,pose,alive")
         try:
             dep.start()
+            if not wait_moving(dep, ns.settle_s, ns.settle_timeout_s):
+                raise RuntimeError(f"pipeline never let the robot move; logs in {log_dir}")
+            results["_baseline"] = baseline(dep, ns.baseline_s)
+            log.info("baseline (no fault): %s", results["_baseline"])
             for fault in faults:
                 if fault == "cut_link" and lab is None:
                     results[fault] = {"time_to_stop_ms": None, "time_to_recover_s": None,
@@ -181,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         "hosts": "netns: router on r, camera+pose2d on a, motion+shield+probe on b" if use_lab else f"loopback ({why_not})",
         "reps": ns.reps, "restart_delay_s": ns.restart_delay_s, "cut_s": ns.cut_s, "hang_s": ns.hang_s,
         "hold_s": ns.hold_s, "stop_bound_ms": STOP_BOUND_MS, "recover_bound_s": RECOVER_BOUND_S,
-        "cell": "default" if ns.keep_cell else f"robot capsule {CLEAR_WORKSPACE} (off the person's path), pose2d --ood-rate 0",
+        "cell": "default" if ns.keep_cell else f"shield {CLEAR_CELL_ENV} (off the person's path), pose2d --ood-rate 0",
         "definitions": __doc__,
         "machine": {"cpus": os.cpu_count(), "loadavg_start": os.getloadavg(), "platform": platform.platform()},
         "wall_s": time.time() - t_start, "log_dir": str(log_dir),
@@ -190,9 +218,19 @@ def main(argv: list[str] | None = None) -> int:
     ns.out.write_text(json.dumps({**results, "_meta": meta}, indent=2) + "\n")
     log.info("wrote %s", ns.out)
     for f, r in results.items():
+        if f.startswith("_"):
+            continue
         log.info("%-12s time_to_stop_ms=%s time_to_recover_s=%s %s", f, _fmt(r.get("time_to_stop_ms")),
                  _fmt(r.get("time_to_recover_s")), r.get("skipped", ""))
     return 0
+
+
+def exit_on_sigterm() -> None:
+    """SIGTERM (timeout, CI) unwinds like Ctrl-C, so the finally blocks kill processes and delete namespaces."""
+    def _raise(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, _raise)
 
 
 def _fmt(v: float | None) -> str:

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.bench_faults import exit_on_sigterm
 from deploy.pipeline import SERVICES, Deployment
 
 log = logging.getLogger("bench_latency")
@@ -210,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-dir", type=Path, default=None)
     ns = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    exit_on_sigterm()
     log_dir = ns.log_dir or Path(tempfile.mkdtemp(prefix="bench_latency_"))
     # Keep the other section of an earlier run (latency and soak are often run separately).
     res: dict[str, Any] = json.loads(ns.out.read_text()) if ns.out.exists() else {}

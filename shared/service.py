@@ -77,7 +77,11 @@ def run_service(service: str, settings_cls: type[S], run: Callable[[ServiceConte
     if ns.duration:
         threading.Timer(ns.duration, stop.set).start()
     instance = ns.instance or default_instance(service)
-    session = open_session(zcfg)
+    try:
+        session = open_session(zcfg, stop)
+    except InterruptedError:
+        log.info("stopped before a router was reachable")
+        return 0
     token = None
     ctx = ServiceContext(service, instance, settings, zcfg, session, log, stop)
     try:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from typing import Literal
 
 import zenoh
@@ -17,6 +18,7 @@ from shared.config import CsvList
 log = logging.getLogger(__name__)
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+OPEN_ATTEMPT_MS = 1000
 
 
 class ZenohConfig(BaseSettings):
@@ -48,8 +50,9 @@ def build_config(cfg: ZenohConfig) -> zenoh.Config:
     else:
         put("connect/endpoints", cfg.connect)
         put("listen/endpoints", cfg.listen)
-        # -1: retry forever at start instead of failing when the router is not up yet.
-        put("connect/timeout_ms", -1)
+        # Fail an open attempt after a second; open_session() retries, so start order does not
+        # matter and a process waiting for its router still reacts to signals between attempts.
+        put("connect/timeout_ms", OPEN_ATTEMPT_MS)
         put("connect/exit_on_failure", False)
     put("connect/retry", {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2})
     put("transport/link/tx/lease", cfg.lease_ms)
@@ -61,9 +64,22 @@ def build_config(cfg: ZenohConfig) -> zenoh.Config:
     return conf
 
 
-def open_session(cfg: ZenohConfig) -> zenoh.Session:
-    """Open a session; log where it connects. Close it explicitly (finalisers can hang)."""
-    session = zenoh.open(build_config(cfg))
+def open_session(cfg: ZenohConfig, stop: threading.Event | None = None) -> zenoh.Session:
+    """Open a session, retrying until a router answers (or ``stop`` is set: then raise
+    ``InterruptedError``). Close it explicitly (finalisers can hang)."""
+    attempt = 0
+    while True:
+        try:
+            session = zenoh.open(build_config(cfg))
+            break
+        except zenoh.ZError as exc:
+            attempt += 1
+            if cfg.mode == "router":
+                raise
+            if attempt == 1 or attempt % 10 == 0:
+                log.warning("no Zenoh router at %s yet (%s); retrying", cfg.connect, exc)
+            if stop is not None and stop.wait(0.2):
+                raise InterruptedError("stopped while waiting for the Zenoh router") from None
     log.info("zenoh %s session %s; connect=%s listen=%s lease=%d ms",
              cfg.mode, session.info.zid(), cfg.connect, cfg.listen, cfg.lease_ms)
     return session

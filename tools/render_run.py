@@ -275,7 +275,8 @@ class Collector:
         self.received: collections.Counter[str] = collections.Counter()
 
     def handle(self, key: str, payload: bytes, cls: type[WireModel], attr: str) -> None:
-        self.received[attr] += 1
+        with self._lock:
+            self.received[attr] += 1
         try:
             msg = decode(cls, payload)
         except WireError as err:
@@ -312,8 +313,11 @@ def record(session, duration_s: float | None, out: Path, fps: float,  # type: ig
     """Subscribe, write one composite per 1/fps to ``out`` (mp4v) until ``duration_s`` passed (None:
     until ``stop`` is set), then the last composite as a PNG beside it."""
     col = Collector()
-    subs = [session.declare_subscriber(k, (lambda c, a: lambda s: col.handle(str(s.key_expr), s.payload.to_bytes(), c, a))(cls, attr))
-            for k, cls, attr in STREAMS]
+
+    def handler(cls: type[WireModel], attr: str):  # type: ignore[no-untyped-def]
+        return lambda sample: col.handle(str(sample.key_expr), sample.payload.to_bytes(), cls, attr)
+
+    subs = [session.declare_subscriber(k, handler(cls, attr)) for k, cls, attr in STREAMS]
     out.parent.mkdir(parents=True, exist_ok=True)
     writer: cv2.VideoWriter | None = None
     size = (0, 0)
@@ -354,6 +358,7 @@ def record(session, duration_s: float | None, out: Path, fps: float,  # type: ig
                 written += 1
             ticker.late = 0
     finally:
+        stop.set()  # also ends the calibration thread
         if timer is not None:
             timer.cancel()
         for s in subs:
@@ -362,8 +367,9 @@ def record(session, duration_s: float | None, out: Path, fps: float,  # type: ig
             writer.release()
     if img is not None:
         cv2.imwrite(str(out.with_suffix(".png")), img)
-    return {"video_frames": written, **{f"received.{k}": v for k, v in col.received.items()},
-            **{f"bad.{k}": v for k, v in col.bad.items()}}
+    with col._lock:
+        return {"video_frames": written, **{f"received.{k}": v for k, v in col.received.items()},
+                **{f"bad.{k}": v for k, v in col.bad.items()}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -372,7 +378,8 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m tools.render_run", description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C/SIGTERM)")
-    p.add_argument("--out", type=Path, default=Path("out/run.mp4"), help="video file (a .png of the last frame beside it)")
+    p.add_argument("--out", type=Path, default=Path("out/run.mp4"),
+                   help="video file (a .png of the last composite is written beside it)")
     p.add_argument("--fps", type=float, default=12.5, help="composites per second")
     p.add_argument("--zenoh-connect", default=None, help="router endpoint(s), comma-separated")
     ns = p.parse_args(argv)

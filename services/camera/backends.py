@@ -29,7 +29,7 @@ class Tick:
 class Backend(Protocol):
     cameras: list[PinholeCamera]
     exhausted: bool
-    renders: bool  # images come from :meth:`render` (skippable when late), not from the capture
+    renders: bool  # True: images come from :meth:`render` (simulator), not from the capture
 
     def capture(self, k: int, period: float) -> Tick | None: ...
 

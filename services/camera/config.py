@@ -6,6 +6,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.camera.simulation.scenario import SCENARIOS
 from shared.config import CsvList
 
 
@@ -58,4 +59,6 @@ class CameraSettings(BaseSettings):
                 raise ValueError(f"device_indices must be integers, got {bad}")
         if self.backend == "sim" and not self.cams:
             raise ValueError("cams must name at least one camera")
+        if self.backend == "sim" and not self.h36m_dir and self.scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.scenario!r}; known: {', '.join(sorted(SCENARIOS))}")
         return self

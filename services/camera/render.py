@@ -90,7 +90,8 @@ class CellRenderer:
                 continue
             for a, b, r, col in CAPSULES:
                 if z[a] > MIN_DEPTH_M and z[b] > MIN_DEPTH_M:
-                    items.append((0.5 * (z[a] + z[b]), len(items), ("bone", uv[a], uv[b], r / (0.5 * (z[a] + z[b])), col)))
+                    zm = 0.5 * (z[a] + z[b])
+                    items.append((zm, len(items), ("bone", uv[a], uv[b], r / zm, col)))
             if (z[list(TORSO)] > MIN_DEPTH_M).all():
                 items.append((float(z[list(TORSO)].mean()) + 0.02, len(items), ("torso", uv[list(TORSO)])))
             h = J["head"]

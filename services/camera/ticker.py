@@ -21,10 +21,6 @@ class RateTicker:
         self.k = 0
         self.late = 0  # ticks skipped because the loop was too slow
 
-    def due(self, k: int) -> float:
-        """Monotonic time at which tick ``k`` was due."""
-        return self.t0 + k * self.period
-
     def wait(self, stop: threading.Event) -> int | None:
         """Sleep until the next tick is due and return its index; None once ``stop`` is set."""
         due = self.t0 + self.k * self.period

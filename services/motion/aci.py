@@ -123,12 +123,31 @@ class ConformalMonitor:
                 continue
             with np.errstate(divide="ignore", invalid="ignore"):
                 s = np.linalg.norm(y[ok] - p.centers[k - 1][ok], axis=-1) / p.radii[k - 1][ok]
-            score = float(np.nanmax(np.where(np.isnan(s), np.inf, s)))
-            self.trackers[k - 1].update(score)
-            p.seen[k - 1] = True
-            p.step_miss[k - 1] = score > 1.0
+            self._score(p, k, float(np.nanmax(np.where(np.isnan(s), np.inf, s))))
         self._retire(stamp)
         self._update_flag()
+
+    def observe_scores(self, stamp: float, step_scores: np.ndarray) -> None:
+        """Offline replay: all K normalised step scores of the prediction made at ``stamp`` at once
+        (the online delay is ignored; predictions must come in time order)."""
+        sc = np.asarray(step_scores, dtype=np.float64)
+        if sc.shape != (self.k_pred,):
+            raise ValueError(f"expected {self.k_pred} step scores")
+        p = _Pending(float(stamp), np.empty(0), np.empty(0), np.zeros(self.k_pred, bool), np.zeros(self.k_pred, bool))
+        for k in range(1, self.k_pred + 1):
+            if np.isfinite(sc[k - 1]):
+                self._score(p, k, float(sc[k - 1]))
+        if p.seen.all():
+            self._recent.append(bool(p.step_miss.any()))
+            self.n_completed += 1
+        else:
+            self.n_unmatched += 1
+        self._update_flag()
+
+    def _score(self, p: _Pending, k: int, score: float) -> None:
+        self.trackers[k - 1].update(score)
+        p.seen[k - 1] = True
+        p.step_miss[k - 1] = score > 1.0
 
     def _retire(self, now: float) -> None:
         horizon = self.k_pred * self.dt + 0.5 * self.dt

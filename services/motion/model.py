@@ -176,7 +176,8 @@ class DCTFormer(nn.Module):
 class WorldPredictor(nn.Module):
     """Export wrapper: world poses + covariances in, world μ and Σ out (canonicalisation inside).
 
-    Σ_c = R Σ Rᵀ on the way in, Σ = Rᵀ L Lᵀ R on the way out; translation leaves Σ unchanged.
+    Σ_c = R Σ Rᵀ on the way in, Σ = Rᵀ L Lᵀ R on the way out (float64); translation leaves Σ
+    unchanged. Returns (μ [B,K_P,J,3] float32, Σ [B,K_P,J,3,3] float64).
     """
 
     def __init__(self, core: DCTFormer) -> None:
@@ -192,7 +193,8 @@ class WorldPredictor(nn.Module):
         pc = torch.einsum("bij,btkj->btki", rot, poses - origin)
         cc = torch.einsum("bij,btkjl,bml->btkim", rot, covs, rot)
         mean_c, chol = self.core(pc, covariance_features(cc, valid))
-        sig_c = chol @ chol.transpose(-1, -2)
         mean = torch.einsum("bji,btkj->btki", rot, mean_c) + origin
-        sig = torch.einsum("bji,btkjl,blm->btkim", rot, sig_c, rot)
-        return mean, sig
+        # Σ = A Aᵀ with A = Rᵀ L, formed in float64: in float32 the product loses positive
+        # definiteness for σ spanning 1 mm..1 m with |ρ| near the bound.
+        factor = torch.einsum("bji,btkjl->btkil", rot, chol).double()
+        return mean, factor @ factor.transpose(-1, -2)

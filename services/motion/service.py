@@ -5,8 +5,8 @@ One tick per pose3d message. A watchdog runs the OOD branch when no pose3d arriv
 silent, so a dead upstream makes the sets grow (ISO anchor ageing) and finally invalid, never frozen.
 Rejected input (malformed, wrong shape, NaN, stale, out of order) is counted by the Inbox and is
 simply missing here. Tick stamps: the capture stamp of the pose; a watchdog tick takes the nominal
-capture time last + 1/rate; a pose that arrives after the watchdog already used its slot keeps the
-later tick stamp (its own capture stamp anchors the ISO sets, so the sets stay sound).
+capture time last + 1/rate; a pose that arrives after the watchdog already used its slot does not
+step Algorithm 1 again (M would shift twice in one period), it only refreshes the ISO anchor.
 """
 from __future__ import annotations
 
@@ -192,14 +192,18 @@ class MotionService:
             for _ in range(1, min(n, MAX_CATCH_UP_TICKS)):  # frames that never arrived
                 self.tick(track, track.last_stamp + self.s.dt, None, None, False, None, publish=False)
                 self.counters.inc("ticks.gap")
-            if stamp < track.last_stamp:  # the watchdog already used this frame's slot
-                self.counters.inc("late.pose3d")
-            stamp = max(stamp, track.last_stamp)
         valid = pose_is_valid(msg, self.s.max_joint_var_m2)
         if valid:  # the ISO anchor: last measured pose at its own capture stamp
             track.anchor = self.iso.anchor(msg.joints, msg.covs, msg.stamp)
         else:
             self.counters.inc("pose3d.ood")
+        if track.last_stamp is not None and stamp < track.last_stamp + 0.5 * self.s.dt:
+            # The watchdog already ran this frame's slot as OOD. Stepping again would shift M twice
+            # for one frame period (its slots would no longer match their times) and put one frame
+            # into H twice; the pose still refreshes the ISO anchor used by the next tick.
+            self.counters.inc("late.pose3d")
+            track.deadline = rec.t_rx_mono + self.s.watchdog_s
+            return
         self.tick(track, stamp, msg.joints, msg.covs, valid, rec.t_rx_mono)
         track.deadline = rec.t_rx_mono + self.s.watchdog_s
 

@@ -67,21 +67,32 @@ def brake_phases(sd: float, sdd: float, lim: ScalingLimits) -> list[Phase]:
 
 
 def step_phases(state: PathState, target: float, dur: float, lim: ScalingLimits, substep: float = 1e-3) -> list[Phase]:
-    """Constant-jerk substeps over ``dur`` steering sdot toward ``target`` (bang-bang on sddot with a
-    look-ahead: ramp sddot back to 0 in time to land on the target)."""
+    """Constant-jerk substeps over ``dur`` steering sdot toward ``target`` without overshoot.
+
+    reach = sdot + sddot |sddot| / (2 J) is where sdot ends if sddot is ramped to 0 at full jerk; each
+    substep takes the jerk (within +-J and the acceleration bound) whose reach after the substep is
+    closest to the target. reach grows monotonically with the jerk, so bisection finds it."""
+    A, J = lim.A, lim.J
     phases: list[Phase] = []
     st = state
     n = max(1, round(dur / substep))
     h = dur / n
+
+    def reach_after(j: float) -> float:
+        a = st.sdd + j * h
+        return st.sd + st.sdd * h + j * h * h / 2 + a * abs(a) / (2 * J)
+
     for _ in range(n):
-        reach = st.sd + st.sdd * abs(st.sdd) / (2 * lim.J)  # sdot once sddot is ramped to 0
-        if reach < target - 1e-9:
-            a_goal = lim.A
-        elif reach > target + 1e-9:
-            a_goal = -lim.A
+        lo, hi = max(-J, (-A - st.sdd) / h), min(J, (A - st.sdd) / h)
+        if reach_after(hi) <= target:
+            jerk = hi
+        elif reach_after(lo) >= target:
+            jerk = lo
         else:
-            a_goal = 0.0
-        jerk = min(max((a_goal - st.sdd) / h, -lim.J), lim.J)
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if reach_after(mid) < target else (lo, mid)
+            jerk = 0.5 * (lo + hi)
         nxt = advance(st, h, jerk)
         if nxt.sd < 0:  # never drive backwards along the path: brake exactly instead
             return phases + brake_phases(st.sd, st.sdd, lim)

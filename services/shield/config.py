@@ -54,6 +54,8 @@ class ShieldSettings(BaseSettings):
     transport_s: float = Field(0.005, ge=0.0, description="command transport + controller delay added to data age (s)")
     verify_margin_m: float = Field(0.0, ge=0.0, description="extra clearance required beyond the capsules (m)")
     plan_sample_s: float = Field(0.005, gt=0.0, description="sampling of the plan sent in the command (s)")
+    either_model: bool = Field(True, description="conformal sets: an interval is safe if the robot misses the "
+                               "conformal set or the worst-case set growing from step 0 (SaRA's multi-model rule)")
     degraded_policy: Literal["stop", "worst_case"] = Field(
         "stop", description="on untrusted data: stop (brake on the last verified plan) or worst_case "
         "(verify against the set growing from the last valid pose, at most SLOW)")

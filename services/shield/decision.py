@@ -51,6 +51,7 @@ class Trusted:
     v: float
     cap: ShieldState
     data_stamp: float
+    mode: str = "iso13855"  # the occupancy's set type
 
 
 def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings) -> Trusted | Verdict | None:
@@ -78,7 +79,7 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
     if occ.ood and not occ.fallback:
         return Verdict("STOP", "ood", "OOD occupancy without fallback sets", **base)
     cap: ShieldState = "SLOW" if (occ.ood or occ.fallback) else "CONTINUE"
-    return Trusted(s.human, h, max(age, 0.0), max(cfg.v_human, h.v_max), cap, occ.stamp)
+    return Trusted(s.human, h, max(age, 0.0), max(cfg.v_human, h.v_max), cap, occ.stamp, occ.mode)
 
 
 def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsules, cfg: ShieldSettings) -> Verdict | None:
@@ -160,7 +161,9 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
         f = failures[0]
         return Verdict("STOP", f.reason, f.detail + "; braking on the last verified plan", f.human, **summary), None
     cap = "SLOW" if failures or any(t.cap == "SLOW" for t in trusted) else "CONTINUE"
-    humans = [TrackedHuman(t.set, t.age + cfg.transport_s, t.v) for t in trusted]
+    humans = [TrackedHuman(t.set, t.age + cfg.transport_s, t.v,
+                           t.set.worst_case() if cfg.either_model and t.mode == "conformal" else None)
+              for t in trusted]
     res = failsafe.cycle(state, humans, max_level=1.0 if cap == "CONTINUE" else cfg.slow_override)
     v = dict(clearance_m=res.clearance_m, **summary)
     if res.plan is None:

@@ -36,6 +36,7 @@ class TrackedHuman:
     set: HumanSet
     age: float
     v: float
+    alt: HumanSet | None = None  # second model of the same person (worst case from step 0), see cycle()
 
 
 @dataclass(frozen=True)
@@ -102,7 +103,7 @@ class Failsafe:
         pad = [tuple(np.concatenate([x, np.repeat(x[:1], n - x.shape[0], axis=0)]) for x in c) for c in cat]
         return tuple(np.stack(x) for x in zip(*pad))  # type: ignore[return-value]
 
-    def clearances(self, robot: Tube, human: Tube, band_m: float = 0.0) -> np.ndarray:
+    def clearances(self, robot: Tube, human: Tube, band_m: float = 0.0, early: bool = True) -> np.ndarray:
         """Smallest clearance per interval [K] (robot tube of K intervals, human tube of >= K).
 
         Broad phase: |m_r - m_h| - (l_r + l_h) / 2 - r_r - r_h (midpoints m, lengths l) is a lower
@@ -117,7 +118,7 @@ class Failsafe:
         lr = 0.5 * np.linalg.norm(rb - ra, axis=-1) + rr  # [K, L] bounding-ball radius
         lh = 0.5 * np.linalg.norm(hb - ha, axis=-1) + hr  # [K, N]
         dm = np.linalg.norm(mr[:, :, None] - mh[:, None], axis=-1)
-        if band_m <= 0.0:
+        if band_m <= 0.0 and early:
             # Upper bound (midpoint distance minus radii): a pair already at or below the margin
             # decides the candidate without exact distances. Report it as the interval's value.
             ub = dm - rr[:, :, None] - hr[:, None]
@@ -133,19 +134,45 @@ class Failsafe:
         return c.min(axis=(1, 2))
 
     def cycle(self, state: PathState, humans: list[TrackedHuman], max_level: float = 1.0) -> CycleResult:
-        """Fastest verified candidate with level <= max_level (or none)."""
+        """Fastest verified candidate with level <= max_level (or none).
+
+        A person with a second model (``alt``) is missed if the robot misses *either* model in an
+        interval (SaRA's rule for several human models): the person is inside both sets unless one
+        of them fails, so a miss fails only with P(outside A) + P(outside B)."""
         plans = [self.candidate(state, lv) for lv in self.levels if lv <= max_level + 1e-12]
         k_max = max(len(self.interval_ends(p.end)) - 1 for p in plans)
-        human = self.human_tube(humans, k_max)
-        if human is None:
-            return CycleResult(None, 0.0, None, 0)
+        groups: list[tuple[Tube, Tube | None]] = []
+        if any(h.alt is not None for h in humans):
+            for h in humans:
+                main = self.human_tube([h], k_max)
+                alt = None if h.alt is None else self.human_tube([TrackedHuman(h.alt, h.age, h.v)], k_max)
+                if main is None and alt is None:
+                    return CycleResult(None, 0.0, None, 0)
+                groups.append((main, alt) if main is not None else (alt, None))  # type: ignore[arg-type]
+        else:
+            tube = self.human_tube(humans, k_max)
+            if tube is None:
+                return CycleResult(None, 0.0, None, 0)
+            groups.append((tube, None))
         clearance = None
         for n, plan in enumerate(plans, start=1):
             if plan.end <= 0.0:  # already at rest and staying there: nothing can be hit by motion
                 return CycleResult(plan, plan.target, clearance, n)
-            c = self.clearances(self.robot_tube(plan), human, EXACT_BAND_M if n == 1 else 0.0)
+            robot = self.robot_tube(plan)
+            band = EXACT_BAND_M if n == 1 else 0.0
+            worst: np.ndarray | None = None
+            for main, alt in groups:
+                if alt is None:
+                    c = self.clearances(robot, main, band)
+                else:
+                    c = np.maximum(self.clearances(robot, main, band, early=False),
+                                   self.clearances(robot, alt, band, early=False))
+                worst = c if worst is None else np.minimum(worst, c)
+                if n > 1 and (c <= self.margin_m).any():
+                    break  # refuted by this person; the others cannot save it
+            assert worst is not None
             if n == 1:  # reported margin: the fastest candidate's (exact within the band)
-                clearance = float(c.min()) if np.isfinite(c.min()) else None
-            if (c > self.margin_m).all():
+                clearance = float(worst.min()) if np.isfinite(worst.min()) else None
+            if (worst > self.margin_m).all():
                 return CycleResult(plan, plan.target, clearance, n)
         return CycleResult(None, 0.0, clearance, len(plans))

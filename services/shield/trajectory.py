@@ -59,11 +59,12 @@ class NominalPath:
 
 
 def pick_and_place_path(v: np.ndarray, a: np.ndarray, j: np.ndarray, dwell_s: float = 0.2) -> NominalPath:
-    """The simulated robot's task: pick at the left of the table, place at the right, over a ready pose.
+    """The simulated robot's task: pick at the robot's left (+y), place at its right (-y), passing a
+    ready pose in front (+x, where people approach from in the simulated scenarios).
 
-    Joint waypoints (rad) chosen inside the Panda limits; the TCP sweeps about 0.45-0.6 m in front
-    of the base at 0.2-0.5 m height."""
+    Joint waypoints (rad) inside the Panda limits; pick/place TCP about 0.55 m from the base at
+    0.2 m height, the ready pose's TCP at (0.31, 0, 0.49)."""
     ready = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
-    pick = [0.6, 0.35, 0.0, -2.0, 0.0, 2.35, 0.785]
-    place = [-0.6, 0.35, 0.0, -2.0, 0.0, 2.35, 0.785]
+    pick = [1.3, 0.35, 0.0, -2.0, 0.0, 2.35, 0.785]
+    place = [-1.3, 0.35, 0.0, -2.0, 0.0, 2.35, 0.785]
     return NominalPath.through(np.array([ready, pick, ready, place]), v, a, j, dwell_s)

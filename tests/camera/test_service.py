@@ -125,10 +125,12 @@ def test_truth_only_mode(router_endpoint, client_factory) -> None:
     server, client = client_factory(), client_factory()
     rec = Recorder(client)
     time.sleep(0.3)
-    ctx = _run_in_thread(CameraSettings(render=False, scenario="two_person"), router_endpoint, server, 1.5)
+    ctx = _run_in_thread(CameraSettings(render=False, scenario="two_person"), router_endpoint, server, 2.0)
     assert ctx.counters.get("published.frame") == 0
-    assert ctx.counters.get("published.truth") >= 2 * 25
-    assert {keys.sim_truth("h0"), keys.sim_truth("h1")} <= set(rec.msgs)
+    for h in ("h0", "h1"):
+        stamps = [m.stamp for m in rec.msgs[keys.sim_truth(h)]]
+        assert len(stamps) >= 15  # ~2 s minus the scene's start-up (compiling scripts) on a busy CPU
+        assert (len(stamps) - 1) / (stamps[-1] - stamps[0]) > 23.0
     assert not any(k.endswith("/frame") for k in rec.msgs)
 
 
@@ -153,7 +155,7 @@ def test_files_backend_publishes_frames_without_truth(router_endpoint, client_fa
 
 
 def test_slow_rendering_drops_images_not_truth(router_endpoint, client_factory, monkeypatch) -> None:
-    """Renders taking 1.5 periods: late ticks skip their images, the truth keeps (almost) 25 Hz."""
+    """Renders taking 1.5 periods: frames thin out (dropped, counted), the truth keeps 25 Hz."""
     from services.camera.backends import SimBackend
 
     real = SimBackend.render
@@ -169,6 +171,6 @@ def test_slow_rendering_drops_images_not_truth(router_endpoint, client_factory, 
     stamps = np.array([m.stamp for m in rec.msgs[keys.sim_truth("h0")]])
     assert len(stamps) > 20
     rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
-    assert rate > 20.0  # without the skip it would be 1 / 0.06 s = 16.7 Hz at best
-    assert ctx.counters.get("render_skipped") > 5
+    assert rate > 23.0  # rendering inline would give 1 / 0.06 s = 16.7 Hz at best
+    assert ctx.counters.get("frames_dropped") > 5
     assert 0 < ctx.counters.get("published.frame") < 2 * ctx.counters.get("published.truth")

@@ -103,3 +103,9 @@ def test_settings_refuse_real_backends_without_calibration() -> None:
 def test_absent_device_is_a_clear_error() -> None:
     with pytest.raises(SourceError, match="cannot open device 97"):
         VideoCaptureSource("devices", [97, 98])
+
+
+def test_settings_refuse_an_unknown_scenario() -> None:
+    with pytest.raises(ValueError, match="unknown scenario 'nope'"):
+        CameraSettings(scenario="nope")
+    assert CameraSettings(scenario="two_person").scenario == "two_person"

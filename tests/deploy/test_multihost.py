@@ -10,6 +10,7 @@ from collections.abc import Iterator
 
 import pytest
 
+from bench.bench_faults import CLEAR_CELL_ENV  # cell the person never nears: every STOP is a fault's
 from deploy.netns import Lab, unavailable_reason
 from deploy.pipeline import Deployment
 from deploy.probe import first_moving, first_stop, timeline
@@ -24,14 +25,13 @@ SHIELD = ShieldSettings()
 STOP_BOUND_S = SHIELD.watchdog_s + SHIELD.cycle_s + 0.04 + 0.03
 RECOVER_BOUND_S = 2.0
 HOLD_S = 0.5
-CLEAR_WORKSPACE = "-3.0 -3.0 0.0 -3.0 -3.0 0.9 0.25"  # off the scripted person's path: STOPs = faults
 
 
 @pytest.fixture(scope="module")
 def dep(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
     lab = Lab(["r", "a", "b"])
     with lab:
-        d = Deployment(tmp_path_factory.mktemp("multihost"), lab=lab, env={"HRC_SHIELD_WORKSPACE": CLEAR_WORKSPACE},
+        d = Deployment(tmp_path_factory.mktemp("multihost"), lab=lab, env=CLEAR_CELL_ENV,
                        service_args={"pose2d": ["--ood-rate", "0", "--calibrate-frames", "20"]},
                        restart_delay_s=0.5)
         try:

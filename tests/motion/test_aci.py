@@ -112,3 +112,21 @@ def test_unobserved_predictions_are_never_scored() -> None:
     assert [t.n for t in mon.trackers] == [0, 0, 0, 0, 1, 0, 0, 0, 0, 0]  # only step 5, once
     with pytest.raises(ValueError):
         mon.record(3.0, c[:5], np.ones((5, J)))
+
+
+def test_offline_replay_matches_online_counts() -> None:
+    """observe_scores (bench replay) and record/observe (service) agree on the window miss rate."""
+    eps, sigma, n = 0.05, 0.01, 600
+    radii = _certified_radii(eps, sigma, seed=9)
+    stream = _Stream(10, n)
+    online = ConformalMonitor(eps, K, DT, window=500)
+    offline = ConformalMonitor(eps, K, DT, window=500)
+    preds = [stream.prediction(c, sigma) for c in range(n)]
+    for c in range(n):
+        online.observe(c * DT, stream.truth[c])
+        online.record(c * DT, preds[c], radii)
+    for c in range(n - K):
+        scores = (np.linalg.norm(stream.truth[c + 1:c + K + 1] - preds[c], axis=-1) / radii).max(axis=1)
+        offline.observe_scores(c * DT, scores)
+    assert online.status().n_completed == offline.status().n_completed == n - K
+    assert online.status().miss_rate == offline.status().miss_rate

@@ -350,3 +350,11 @@ def test_binned_max_score_joint_coverage_and_artefact(tmp_path) -> None:
     assert np.allclose(cf.conformal_radii(covs, back), cf.select_alpha(alpha13, lam, edges13) * np.sqrt(lam))
     with pytest.raises(ValueError, match="lambda_edges"):
         cf.CalibrationArtefact(**{**art.model_dump(), "lambda_edges": None})
+
+
+def test_bench_clopper_pearson_matches_exact_binomial_interval() -> None:
+    from bench.bench_conformal import clopper_pearson
+
+    for k, n in [(0, 10), (10, 10), (97, 100), (64000, 64673)]:
+        ci = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="exact")
+        assert clopper_pearson(k, n) == pytest.approx([ci.low, ci.high], abs=1e-9)

@@ -66,7 +66,8 @@ def test_translation_invariance_and_yaw_equivariance() -> None:
     torch.testing.assert_close(mt, mean + shift, atol=1e-4, rtol=0)
     torch.testing.assert_close(st, sig, atol=1e-8, rtol=1e-3)
     torch.testing.assert_close(mr, mean @ rz.T, atol=1e-4, rtol=0)
-    torch.testing.assert_close(sr, rz @ sig @ rz.T, atol=1e-8, rtol=1e-3)
+    rzd = rz.double()
+    torch.testing.assert_close(sr, rzd @ sig @ rzd.T, atol=1e-8, rtol=1e-3)
 
 
 def test_extreme_inputs_are_finite() -> None:

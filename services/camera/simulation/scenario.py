@@ -8,7 +8,7 @@ to :data:`SCENARIOS`.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 PhaseKind = Literal["stand", "walk", "reach", "hold", "retract", "turn", "step_back"]
@@ -89,7 +89,6 @@ class Scenario:
     azimuth_jitter_deg: float = 10.0
     distance_jitter_m: float = 0.2
     description: str = ""
-    tags: tuple[str, ...] = field(default_factory=tuple)
 
 
 # Workspace point the default reach goes for: 0.45 m from the base towards the person, 1.0 m high.

@@ -198,15 +198,16 @@ class ScriptCompiler:
 
 
 def compile_script(script: HumanScript, cap: float, az: float, start_distance: float,
-                   dims: BodyDims, jitter: Callable[[Phase], Phase]) -> tuple[list[Segment], Kin]:
-    """Segments of one loop (script + the way back to the start), and the start state."""
+                   dims: BodyDims, jitter: Callable[[int, Phase], Phase]) -> tuple[list[Segment], Kin]:
+    """Segments of one loop (script + the way back to the start), and the start state.
+    ``jitter(i, phase)`` returns the seeded variant of phase i."""
     c = ScriptCompiler(dims, cap, az)
     start_xy = c.world((start_distance, 0.0, 0.0))[:2]
     start = Kin(xy=(float(start_xy[0]), float(start_xy[1])), yaw=_wrap(az + math.pi))
     c.state = start
     reach_side: str | None = None
-    for raw in script.phases:
-        ph = jitter(raw)
+    for i, raw in enumerate(script.phases):
+        ph = jitter(i, raw)
         if ph.kind in ("stand", "hold"):
             c.stand(ph.duration)
         elif ph.kind == "walk":
@@ -249,10 +250,8 @@ class ScriptedMotion:
         dist = script.start_distance + rng.uniform(-1.0, 1.0) * scenario.distance_jitter_m
         offsets = rng.uniform(-0.05, 0.05, size=(len(script.phases), 3))
         scales = rng.uniform(0.8, 1.2, size=len(script.phases))
-        it = iter(range(len(script.phases)))
 
-        def jitter(ph: Phase) -> Phase:
-            i = next(it)
+        def jitter(i: int, ph: Phase) -> Phase:
             if ph.kind in ("stand", "hold"):
                 return replace(ph, duration=ph.duration * float(scales[i]))
             if ph.kind == "reach":

@@ -75,7 +75,9 @@ class ProfileConfig(BaseModel):
     threads: int = Field(default_factory=lambda: int(os.environ.get("HRC_TORCH_THREADS", "1")))
 
 
-def _stages(with_stage4: bool, stage1_steps: int, stage1_minutes: float) -> dict[int, StageConfig]:
+def _stages(
+    with_stage4: bool, stage1_steps: int, stage1_minutes: float, tail_minutes: tuple[float, float]
+) -> dict[int, StageConfig]:
     stages = {
         1: StageConfig(
             number=1, description="deterministic base predictor: MPJPE + velocity loss, GT inputs",
@@ -86,13 +88,15 @@ def _stages(with_stage4: bool, stage1_steps: int, stage1_minutes: float) -> dict
             number=2, description="uncertainty head only (backbone frozen), Gaussian NLL",
             trains="head", init_from_stage=1, steps=1500, lr=1e-3, warmup_steps=100,
             nll_weight=1.0, pose_weight_start=0.0, pose_weight_end=0.0, velocity_weight=0.0,
-            init_head_from_errors=True, select_by="nll", eval_every=250, time_budget_minutes=6.0,
+            init_head_from_errors=True, select_by="nll", eval_every=250,
+            time_budget_minutes=tail_minutes[0],
         ),
         3: StageConfig(
             number=3, description="end to end, NLL + λ·L1(mm), λ 1 -> 0.1",
             trains="all", init_from_stage=2, steps=1500, lr=2e-4, warmup_steps=100,
             nll_weight=1.0, pose_loss="l1_mm", pose_weight_start=1.0, pose_weight_end=0.1,
-            velocity_weight=0.0, select_by="nll", eval_every=250, time_budget_minutes=8.0,
+            velocity_weight=0.0, select_by="nll", eval_every=250,
+            time_budget_minutes=tail_minutes[1],
         ),
     }
     if with_stage4:
@@ -113,7 +117,7 @@ def profile(name: str) -> ProfileConfig:
             name="deployment",
             model=MotionModelConfig(num_joints=13, canonicalize=True, hip_joints=(7, 8)),
             augment=AugmentConfig(time_reversal_p=0.5, mirror_p=0.5, scale_range=(0.92, 1.08)),
-            stages=_stages(True, stage1_steps=6000, stage1_minutes=28.0),
+            stages=_stages(True, stage1_steps=6000, stage1_minutes=28.0, tail_minutes=(6.0, 8.0)),
             final_stage=4,
         )
     if name == "literature":
@@ -121,7 +125,7 @@ def profile(name: str) -> ProfileConfig:
             name="literature",
             model=MotionModelConfig(num_joints=22, canonicalize=False),
             augment=AugmentConfig(time_reversal_p=0.5),
-            stages=_stages(False, stage1_steps=9000, stage1_minutes=36.0),
+            stages=_stages(False, stage1_steps=9000, stage1_minutes=36.0, tail_minutes=(4.0, 5.0)),
             final_stage=3,
         )
     raise ValueError(f"unknown profile {name!r}; use 'deployment' or 'literature'")

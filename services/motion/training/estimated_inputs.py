@@ -89,8 +89,8 @@ def _propagate_dlt(
     mats, uvs = [], []
     for cam, rot in zip(cams, rots):
         r = rot.double().numpy()
-        t = -r @ cam[0].double().numpy()
-        p = _triangulation.projection_matrix(k, r, t)
+        trans = -r @ cam[0].double().numpy()
+        p = _triangulation.projection_matrix(k, r, trans)
         h = pts @ p[:, :3].T + p[:, 3]
         mats.append(p)
         uvs.append(h[:, :2] / h[:, 2:3])

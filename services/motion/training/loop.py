@@ -239,9 +239,11 @@ def run_stage(
         log.info("resumed %s at step %d", last_path, step)
     elif st.init_head_from_errors:
         init_head_from_errors(model, torch.from_numpy(sample_batch(train, prof, 4096, rng)))
+    start_metrics = None
     if ref_mpjpe is None:
-        ref_mpjpe = evaluate(model, valid)["mpjpe_mm"]
-        log.info("start validation %s", evaluate(model, valid))
+        start_metrics = evaluate(model, valid)
+        ref_mpjpe = start_metrics["mpjpe_mm"]
+        log.info("start validation %s", start_metrics)
 
     def save(path: Path) -> None:
         torch.save(
@@ -256,6 +258,12 @@ def run_stage(
 
     def minutes() -> float:
         return minutes_before + (time.monotonic() - t0) / 60.0
+
+    if start_metrics is not None and st.select_by == "nll":
+        # The starting point is a valid fallback: best.pt exists even if no step meets the
+        # MPJPE constraint (then the stage leaves the model as it received it).
+        best = {"score": start_metrics["nll"], "step": 0, **start_metrics}
+        save(out / "best.pt")
 
     def progress() -> float:
         return max(step / st.steps, minutes() / st.time_budget_minutes)

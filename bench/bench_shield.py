@@ -1,0 +1,247 @@
+"""Shield scenarios (issue 7): the simulated person vs the simulated Panda doing pick-and-place.
+
+Offline and deterministic (simulated time, no Zenoh): the camera service's scripted scene gives the
+true pose at any time (services/camera/simulation); a simulated camera samples it at 25 Hz; each
+sample reaches the shield ``LATENCY_S`` later as an Occupancy built by the motion service's own code
+(services/motion: ISO 13855 sets, or the constant-velocity predictor with the conformal calibration
+artefact in models/); the shield runs its real cycle (services/shield/decision.py, failsafe.py) at
+10 ms; the simulated robot executes the verified plans. The same run with both set types:
+
+- ``conformal``: predicted steps with conformal radii (models/calibration_constant_velocity_*),
+  step 0 the current measurement; OOD frames fall back to ISO sets (fallback flag), as motion does;
+- ``iso``: ISO 13855 balls r_meas + v_max t around the last valid measured pose.
+
+Scenarios: walk_1.6 (walk towards the robot at 1.6 m/s), reach_2.0 (reach into the workspace at
+2.0 m/s), ood_burst (approach_reach with 1 s of OOD frames around the reach), camera_dropout
+(approach_reach with 0.6 s without frames), sprint_2.5 (run at 2.5 m/s while the shield assumes
+v_max = 2.0 m/s: contacts are possible there, and reported).
+
+Per scenario and set type: ``contacts_at_speed`` (episodes where a ground-truth body-part capsule,
+radius = half the part thickness of shared/body.py, touches a robot link capsule, secure radius not
+included, while any joint moves), ``time_full_speed_s`` (path speed >= 0.99 of nominal),
+``cycles_completed`` (pick-and-place loops). Top level: shield cycle ``cycle_ms.p50/p99`` (wall
+clock of one decision over all runs; this 2-core machine is shared, so CPU time is reported too).
+
+Run: ``python -m bench.bench_shield`` (writes bench/results/shield.json; about a minute).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.camera.simulation.scene import build_scene
+from services.motion.constant_velocity import ConstantVelocityPredictor
+from services.motion.iso13855 import Iso13855Sets
+from services.motion.occupancy_builder import ArtefactRadii, occupancy_message, predicted_sets
+from services.shield import panda
+from services.shield.cell import build_cell
+from services.shield.config import ShieldSettings
+from services.shield.decision import decide_verified
+from services.shield.inputs import StreamState
+from services.shield.robot import SimulatedRobot
+from shared import keys
+from shared.body import PART_EXTRA, part_segments
+from shared.capsules import pairwise_capsule_clearance
+from shared.inbox import Received
+from shared.joints import NUM_JOINTS
+
+log = logging.getLogger("bench.shield")
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results" / "shield.json"
+ARTEFACT = ROOT / "models" / "calibration_constant_velocity_maxscore_eps0.001.json"
+CAM_DT = 0.04  # 25 Hz camera
+K_PRED = 10
+LATENCY_S = 0.08  # capture -> occupancy at the shield (frame, inference, transport; shield.md §2.5)
+MEAS_SIGMA_M = 0.005  # step-0 uncertainty (notes: >= 5 mm); poses are the simulator's truth
+V_MAX = 2.0  # shield and set growth speed (m/s)
+CONTACT_SUBSTEP_S = 0.002
+MOVING_RAD_S = 1e-4
+FULL_SPEED = 0.99
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    scene: str
+    duration_s: float
+    ood: tuple[float, float] | None = None  # OOD frames in [t0, t1)
+    dropout: tuple[float, float] | None = None  # no frames in [t0, t1)
+
+
+SCENARIOS: dict[str, ScenarioSpec] = {
+    "walk_1.6": ScenarioSpec("walk_toward_1p6", 20.0),
+    "reach_2.0": ScenarioSpec("reach_2p0", 20.0),
+    "ood_burst": ScenarioSpec("approach_reach", 20.0, ood=(2.2, 3.2)),
+    "camera_dropout": ScenarioSpec("approach_reach", 20.0, dropout=(2.4, 3.0)),
+    "sprint_2.5": ScenarioSpec("sprint_2p5", 20.0),
+}
+
+
+class OccupancySource:
+    """Simulated camera + motion service for one person: Occupancy per frame, both set types."""
+
+    def __init__(self, sets: str, t0_epoch: float) -> None:
+        self.sets = sets
+        self.t0 = t0_epoch
+        self.iso = Iso13855Sets(V_MAX, K_PRED, CAM_DT)
+        self.pred = ConstantVelocityPredictor(k_in=2, k_pred=K_PRED, dt=CAM_DT)
+        self.radii = ArtefactRadii(str(ARTEFACT)) if sets == "conformal" else None
+        self.anchor = None
+        self.hist: list[np.ndarray] = []
+        self.seq = 0
+        self.covs = np.tile(np.eye(3) * MEAS_SIGMA_M**2, (NUM_JOINTS, 1, 1))
+
+    def frame(self, t_capture: float, pose: np.ndarray | None):
+        """Occupancy for a frame captured at ``t_capture`` (pose None = OOD frame)."""
+        stamp = self.t0 + t_capture
+        ood = pose is None
+        if not ood:
+            self.anchor = self.iso.anchor(pose, self.covs, stamp)
+            self.hist = (self.hist + [pose])[-2:]
+        else:
+            self.hist = []  # Algorithm 1: an OOD frame breaks the window
+        iso_sets = self.iso.sets(stamp, self.anchor, NUM_JOINTS)
+        self.seq += 1
+        if self.sets == "iso" or ood or len(self.hist) < 2:
+            return occupancy_message("h0", self.seq, stamp, iso_sets, mode="iso13855", v_max=V_MAX,
+                                     model_id="iso13855", fallback=ood, ood=ood)
+        means, covs = self.pred.predict(np.stack(self.hist), None)  # calibrated on ground-truth inputs
+        built = predicted_sets(iso_sets, means, covs, self.radii)
+        return occupancy_message("h0", self.seq, stamp, built.sets, mode="conformal", v_max=V_MAX,
+                                 model_id=self.pred.name, epsilon=self.radii.epsilon,
+                                 calibration_id=self.radii.calibration_id, fallback=built.fallback)
+
+
+def truth_clearance(pose: np.ndarray, q: np.ndarray) -> float:
+    """Ground truth: body-part capsules (half thickness) vs physical link capsules."""
+    ha, hb = part_segments(pose)
+    ra, rb, rr = panda.link_capsules(q[None])
+    return float(pairwise_capsule_clearance(ra[0], rb[0], rr - panda.SECURE_RADIUS, ha, hb, PART_EXTRA).min())
+
+
+def run_episode(name: str, spec: ScenarioSpec, sets: str, seed: int, cfg: ShieldSettings) -> tuple[dict, list, list]:
+    scene = build_scene(spec.scene, seed)
+    motion = scene.humans[0].motion
+    cell = build_cell(cfg)
+    robot = SimulatedRobot(cell.path)
+    t0_epoch = time.time() - spec.duration_s - 60.0  # sane, past capture stamps
+    src = OccupancySource(sets, t0_epoch)
+    pending: list[tuple[float, object]] = []
+    latest: Received | None = None
+    next_capture = 0.0
+    key = keys.occupancy("h0")
+    dt = cfg.cycle_s
+    n = int(round(spec.duration_s / dt))
+    wall, cpu = [], []
+    contacts, in_contact, full_speed_s, min_clear = 0, False, 0.0, np.inf
+    s_start = robot.path_state().s
+    states: dict[str, int] = {}
+    for i in range(n):
+        t = i * dt
+        # camera frames captured up to now, arriving LATENCY_S later
+        while next_capture <= t + 1e-9:
+            tc = next_capture
+            next_capture += CAM_DT
+            if spec.dropout and spec.dropout[0] <= tc < spec.dropout[1]:
+                continue
+            ood = bool(spec.ood and spec.ood[0] <= tc < spec.ood[1])
+            pending.append((tc + LATENCY_S, src.frame(tc, None if ood else motion.pose_at(tc))))
+        while pending and pending[0][0] <= t + 1e-9:
+            arrival, occ = pending.pop(0)
+            latest = Received(key, occ, t0_epoch + arrival, arrival)
+        streams = [StreamState(key, "h0", latest, None)] if latest is not None else []
+        state = robot.path_state()
+        w0, c0 = time.perf_counter(), time.thread_time()
+        verdict, res = decide_verified(streams, t0_epoch + t, t, True, cell.failsafe, state, cfg)
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.thread_time() - c0)
+        states[verdict.state] = states.get(verdict.state, 0) + 1
+        if res is not None and res.plan is not None:
+            robot.execute(res.plan)
+        # execute one cycle, checking ground-truth contact at 2 ms
+        for k in range(int(round(dt / CONTACT_SUBSTEP_S))):
+            tau = (k + 1) * CONTACT_SUBSTEP_S
+            q, dq = robot.plan.joints(np.array([robot.t + tau]))
+            c = truth_clearance(motion.pose_at(t + tau), q[0])
+            min_clear = min(min_clear, c)
+            hit = c < 0.0 and np.abs(dq[0]).max() > MOVING_RAD_S
+            if hit and not in_contact:
+                contacts += 1
+                log.warning("%s/%s: contact at speed t=%.3f s, |qd|max %.3f rad/s", name, sets, t + tau, np.abs(dq[0]).max())
+            in_contact = hit
+        if state.sd >= FULL_SPEED:
+            full_speed_s += dt
+        robot.step(dt)
+    s_end = robot.path_state().s
+    out = {
+        "contacts_at_speed": contacts,
+        "time_full_speed_s": round(full_speed_s, 3),
+        "cycles_completed": int((s_end - s_start) // cell.path.period),
+        "path_progress_cycles": round((s_end - s_start) / cell.path.period, 3),
+        "min_truth_clearance_m": round(float(min_clear), 4),
+        "states": states,
+        "duration_s": spec.duration_s,
+    }
+    return out, wall, cpu
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip() or "none"
+    except OSError:
+        return "unknown"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--only", default="", help="comma-separated scenario names")
+    ap.add_argument("--out", default=str(RESULTS))
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cfg = ShieldSettings(v_human=V_MAX)
+    names = [s for s in args.only.split(",") if s] or list(SCENARIOS)
+    results: dict = {}
+    wall_all, cpu_all = [], []
+    for name in names:
+        results[name] = {}
+        for sets in ("conformal", "iso"):
+            r, wall, cpu = run_episode(name, SCENARIOS[name], sets, args.seed, cfg)
+            results[name][sets] = r
+            wall_all += wall
+            cpu_all += cpu
+            log.info("%-15s %-9s contacts %d  full speed %.2f s  cycles %d (%.2f)  min clearance %.3f m  %s",
+                     name, sets, r["contacts_at_speed"], r["time_full_speed_s"], r["cycles_completed"],
+                     r["path_progress_cycles"], r["min_truth_clearance_m"], r["states"])
+    w, c = np.array(wall_all) * 1e3, np.array(cpu_all) * 1e3
+    results["cycle_ms"] = {"p50": round(float(np.percentile(w, 50)), 3), "p99": round(float(np.percentile(w, 99)), 3),
+                           "cpu_p50": round(float(np.percentile(c, 50)), 3), "cpu_p99": round(float(np.percentile(c, 99)), 3),
+                           "n": int(w.size)}
+    ratio = {}
+    for name in names:
+        iso_t = results[name]["iso"]["time_full_speed_s"]
+        ratio[name] = round(results[name]["conformal"]["time_full_speed_s"] / iso_t, 3) if iso_t > 0 else None
+    results["full_speed_ratio_conformal_over_iso"] = ratio
+    results["setup"] = {
+        "v_max_mps": V_MAX, "latency_s": LATENCY_S, "camera_hz": 1 / CAM_DT, "cycle_s": cfg.cycle_s,
+        "interval_s": cfg.interval_s, "conformal_artefact": ARTEFACT.name, "predictor": "constant_velocity(window=2)",
+        "seed": args.seed, "machine": platform.processor() or platform.machine(), "python": platform.python_version(),
+        "commit": git_commit(),
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
+    log.info("cycle wall p50 %.3f ms p99 %.3f ms (cpu p50 %.3f p99 %.3f); full-speed ratio conformal/iso %s; wrote %s",
+             results["cycle_ms"]["p50"], results["cycle_ms"]["p99"], results["cycle_ms"]["cpu_p50"],
+             results["cycle_ms"]["cpu_p99"], ratio, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

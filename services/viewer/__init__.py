@@ -1,0 +1,1 @@
+"""Live viewer: the pipeline's wire as a Foxglove scene (WebSocket), raw MCAP recording and replay."""

@@ -1,0 +1,92 @@
+"""Training: stage-2 freezing, overfitting a tiny batch, determinism, stage configs."""
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from services.motion.model import DCTFormer
+from services.motion.model_config import MotionModelConfig
+from services.motion.training import losses
+from services.motion.training.config import StageConfig, profile
+from services.motion.training.loop import _trainable, init_head_from_errors, stage_loss
+
+
+def _windows(b: int = 32, seed: int = 0) -> torch.Tensor:
+    """Synthetic smooth motion: per-joint sinusoids + drift, metres, [b, 60, 13, 3]."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(60.0)[None, :, None, None] * 0.04
+    amp = 0.2 * torch.rand(b, 1, 13, 3, generator=g)
+    freq = 0.5 + 1.5 * torch.rand(b, 1, 13, 3, generator=g)
+    phase = 6.28 * torch.rand(b, 1, 13, 3, generator=g)
+    base = torch.randn(b, 1, 13, 3, generator=g) * 0.3
+    return base + amp * torch.sin(6.28 * freq * t + phase)
+
+
+def _run(model: DCTFormer, st: StageConfig, steps: int, windows: torch.Tensor) -> list[float]:
+    params = _trainable(model, st)
+    opt = torch.optim.Adam(params, lr=1e-3)
+    gen = torch.Generator().manual_seed(0)
+    out = []
+    for i in range(steps):
+        loss, _ = stage_loss(model, st, windows, i / steps, gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        out.append(float(loss))
+    return out
+
+
+def test_stage2_freezes_backbone_bit_identical() -> None:
+    torch.manual_seed(0)
+    model = DCTFormer(MotionModelConfig())
+    w = _windows()
+    init_head_from_errors(model, w)
+    backbone = {k: v.clone() for k, v in model.state_dict().items() if not k.startswith("head_")}
+    head = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("head_")}
+    _run(model, profile("deployment").stages[2], 5, w)
+    after = model.state_dict()
+    for k, v in backbone.items():
+        assert torch.equal(after[k], v), f"backbone tensor {k} changed in stage 2"
+    assert any(not torch.equal(after[k], v) for k, v in head.items())
+
+
+def test_overfit_tiny_batch() -> None:
+    torch.manual_seed(0)
+    model = DCTFormer(MotionModelConfig())
+    w = _windows()
+    st = profile("deployment").stages[1]
+    zero_vel = float(losses.mpjpe(w[:, 49:50].expand(-1, 10, -1, -1), w[:, 50:]))
+    _run(model, st, 200, w)
+    model.eval()
+    from services.motion.training.loop import prepare
+
+    with torch.no_grad():
+        obs, feats, tgt, _ = prepare(model, w, 0.0, torch.Generator())
+        mean, _ = model(obs, feats)
+    err = float(losses.mpjpe(mean, tgt))
+    assert err < 0.2 * zero_vel, (err, zero_vel)
+
+
+def test_same_seed_same_losses() -> None:
+    w = _windows(8)
+    st = profile("deployment").stages[1]
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        runs.append(_run(DCTFormer(MotionModelConfig()), st, 5, w))
+    assert runs[0] == runs[1]
+
+
+def test_stage_configs_are_consistent() -> None:
+    for name, final in (("deployment", 4), ("literature", 3)):
+        prof = profile(name)
+        assert prof.final_stage == final
+        assert prof.stages[1].trains == "backbone" and prof.stages[1].nll_weight == 0
+        assert prof.stages[2].trains == "head"
+        assert prof.stages[3].pose_weight_start > prof.stages[3].pose_weight_end  # λ reduced
+    with pytest.raises(ValueError):
+        StageConfig(number=9, description="bad", trains="head", steps=1, nll_weight=0.0)
+    with pytest.raises(ValueError):
+        profile("nope")
