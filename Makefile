@@ -7,7 +7,7 @@ DURATION ?=
 export PYTHONPATH := $(CURDIR)
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: run test venv compose-check bench-motion bench-conformal bench-shield bench-ood bench-pipeline bench-latency bench-faults bench-pose2d clean
+.PHONY: run test venv compose-check bench-motion bench-conformal bench-ood bench-pipeline bench-shield bench-latency bench-faults clean
 
 $(STAMP): requirements.txt requirements-dev.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,14 +28,27 @@ compose-check: $(STAMP)
 	$(VENV)/bin/check-jsonschema --builtin-schema vendor.compose-spec compose.yaml
 	$(VENV)/bin/docker-compose -f compose.yaml config --quiet
 
+# Benchmarks: each prints our figures beside the baselines and writes bench/results/<name>.json.
 bench-motion: $(STAMP)
 	$(PY) -m bench.bench_motion
 
 bench-conformal: $(STAMP)
 	$(PY) -m bench.bench_conformal
 
+bench-ood: $(STAMP)
+	$(PY) -m bench.bench_ood
+
+bench-pipeline: $(STAMP)
+	$(PY) -m bench.bench_pipeline
+
 bench-shield: $(STAMP)
 	$(PY) -m bench.bench_shield
+
+bench-latency: $(STAMP)
+	$(PY) -m bench.bench_latency
+
+bench-faults: $(STAMP)
+	$(PY) -m bench.bench_faults
 
 clean:
 	rm -rf out runs .pytest_cache

@@ -2,19 +2,26 @@
 
 Calibrate on S11, test on S5 (split by subject), world coordinates z up, 13 joints, every stride-1
 window of both 50 -> 25 fps phases, K_I = 50 observed, K_P = 10 predicted steps (40 ms). Inputs are
-ground-truth poses (the model's nominal input covariance), as in the paper's table.
+ground-truth poses (the model's nominal input covariance), as in the paper's table; ``--inputs
+simulated`` uses estimated poses + covariances from the motion model's virtual-stereo simulator
+(what the deployed service sees) and writes conformal_estinputs.json / *_estinputs.json artefacts.
+Main predictor: models/motion_deployment_j13.pt, else (file missing) the constant-velocity one.
 
 Rows (all through the same sphere-set code path: centre, radius, ball membership):
 - ``paper_eps*``: the paper's per-(k, j) calibrator (per-cell guarantee);
 - ``maxscore_eps*``: per-window max-score calibrator with per-(k, j) weights fitted on one half of
   the S11 recordings and alpha* calibrated on the other half (joint guarantee over 13 x 10 cells);
 - ``maxscore_unweighted_eps*`` (w = 1, all of S11), ``pooled_eps0.01``, ``ellipsoid_eps0.01``
-  (Mahalanobis score) and the constant-velocity predictor's rows as extras;
+  (Mahalanobis score), ``*_binned_*`` (Mondrian lambda_max bins; only when C varies) and the
+  constant-velocity predictor's rows (``cv_*``) as extras;
 - ``iso_1.6`` / ``iso_2.0``: ISO 13855 balls 5 mm + v t around the last observed pose.
 
 Volumes: ``volume_paper_m3`` = 4/3 pi mean(r)^3 (the paper's 0.191 / 0.017), ``volume_mean_m3`` =
 mean of per-sphere volumes. Coverage intervals are Clopper-Pearson 95 % over cells / windows; the
 windows overlap (stride 1), so the effective sample is closer to the number of recordings.
+``time_continuous``: the 50 fps truth 20 ms after each step against the previous step's ball grown
+at v (shared.reachability.grow_radius_at). ``aci_monitor`` (maxscore_eps0.01): the online drift
+monitor (services/motion/aci.py) replayed over each S5 recording.
 
 Run: ``python -m bench.bench_conformal`` (writes bench/results/conformal.json and the calibration
 artefacts models/calibration_*.json; per-cell predictions are cached under runs/conformal_cache/).

@@ -5,12 +5,18 @@ Measured from outside, as the robot executor sees the shield (deploy/probe.py, o
 - **stopped** = the executor applies STOP: a STOP command arrived, or the newest command's
   ``valid_until`` passed with no newer command (the executor brakes on its own; this is the only
   possible observable when the shield itself or the router dies). ``stop_how`` says which.
-- **time_to_stop_ms** = first stopped instant after the fault - fault instant (worst over repetitions).
+- **time_to_stop_ms** = first STOP *command* after the fault - fault instant (the shield's data
+  watchdog / liveliness decision), except for kill_shield and kill_router where no command can
+  arrive: there it is the executor's expiry (``valid_until`` of the last command). Worst over
+  repetitions. ``time_to_stop_executor_ms``: first stopped instant of the executor in any way
+  (an expiry caused by jitter may come first).
 - **back** = the faulty component is on the wire again: its liveliness token reappears (kills: the
   supervisor restarts it after ``restart_delay_s``, as compose does; router: first token seen again),
   the link is restored (cut_link), or SIGCONT (hang_motion).
-- **time_to_recover_s** = first instant after *back* from which the executor may move (CONTINUE or
-  SLOW) for ``hold_s`` - *back* (worst over repetitions); ``time_to_first_move_s`` without the hold.
+- **time_to_recover_s** = first instant after *back* from which the shield lets the robot move
+  (CONTINUE or SLOW, no STOP command, no command gap longer than validity + ``gap_tolerance_s``) for
+  ``hold_s`` - *back* (worst over repetitions); ``time_to_recover_strict_s`` with no gap tolerance,
+  ``time_to_first_move_s`` without the hold.
 - **_baseline**: STOP episodes in a fault-free window first (machine load, scripted scene), the
   noise floor of these figures.
 With network namespaces (root) the components sit on three hosts (router / camera+pose2d /
@@ -33,7 +39,7 @@ from typing import Any
 
 from deploy.netns import Lab, unavailable_reason
 from deploy.pipeline import Deployment
-from deploy.probe import Span, first_moving, first_stop, timeline
+from deploy.probe import Span, first_moving, first_stop, timeline, with_slack
 
 log = logging.getLogger("bench_faults")
 FAULTS = ("kill_camera", "kill_pose2d", "kill_motion", "kill_shield", "kill_router", "cut_link", "hang_motion")
@@ -96,20 +102,33 @@ def run_fault(dep: Deployment, fault: str, ns: argparse.Namespace) -> dict[str, 
     t_f, t_back = info["t_fault"], info["t_back"]
     out: dict[str, Any] = {k: v for k, v in info.items() if not k.startswith("t_")}
     stop = dep.wait_for(lambda: first_stop(spans(dep, t_f), t_f), 5.0)
-    if stop is not None:
-        out.update(time_to_stop_ms=1e3 * (stop.t0 - t_f), stop_how="expiry" if stop.reason == "expired" else "command",
-                   stop_reason=stop.reason.split(":")[0])
-    else:
-        out.update(time_to_stop_ms=None, stop_how=None, stop_reason="no STOP observed")
+    cmd_stop = dep.wait_for(lambda: dep.select("cmd", t_f, lambda c: c["state"] == "STOP")[:1], 5.0)
+    executor_ms = None if stop is None else 1e3 * (stop.t0 - t_f)
+    command_ms = 1e3 * (cmd_stop[0]["t"] - t_f) if cmd_stop else None
+    # The shield's own STOP decision where its commands can still reach the executor; the
+    # executor's expiry where they cannot (the shield or the router is dead).
+    by_expiry = fault in ("kill_shield", "kill_router")
+    out.update(time_to_stop_ms=executor_ms if by_expiry else command_ms, stop_by="expiry" if by_expiry else "command",
+               time_to_stop_executor_ms=executor_ms, time_to_stop_command_ms=command_ms,
+               executor_stop_how=None if stop is None else ("expiry" if stop.reason == "expired" else "command"),
+               stop_reason=(cmd_stop[0]["reason"].split(":")[0] if cmd_stop and not by_expiry
+                            else stop.reason if stop else "no STOP observed"))
     if t_back is None:
         out.update(time_to_recover_s=None, error="component not back on the wire")
         return out
     out["time_to_back_s"] = t_back - t_f
     if info.get("t_restart"):
         out["restart_after_s"] = info["t_restart"] - t_f
-    t_rec = dep.wait_for(lambda: first_moving(spans(dep, t_back), t_back, ns.hold_s), ns.recover_timeout_s)
+
+    def recovered(slack: float, hold: float) -> float | None:
+        sp = timeline(with_slack(dep.select("cmd", t_back - 1.0), slack), end=time.time())
+        return first_moving(sp, t_back, hold)
+
+    t_rec = dep.wait_for(lambda: recovered(ns.gap_tolerance_s, ns.hold_s), ns.recover_timeout_s)
     out["time_to_recover_s"] = None if t_rec is None else max(t_rec - t_back, 0.0)
-    t_move = first_moving(spans(dep, t_back), t_back, 0.0)
+    t_strict = recovered(0.0, ns.hold_s)
+    out["time_to_recover_strict_s"] = None if t_strict is None else max(t_strict - t_back, 0.0)
+    t_move = recovered(0.0, 0.0)
     out["time_to_first_move_s"] = None if t_move is None else max(t_move - t_back, 0.0)
     if t_rec is not None and info.get("t_restart"):
         out["time_to_recover_from_restart_s"] = t_rec - info["t_restart"]
@@ -161,8 +180,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--settle-timeout-s", type=float, default=60.0)
     p.add_argument("--return-timeout-s", type=float, default=30.0)
     p.add_argument("--recover-timeout-s", type=float, default=20.0)
+    p.add_argument("--gap-tolerance-s", type=float, default=0.07,
+                   help="recovery: command gaps up to validity + this are jitter, not a stop")
     p.add_argument("--baseline-s", type=float, default=20.0, help="fault-free window measured first")
     p.add_argument("--keep-cell", action="store_true", help="keep the default robot workspace and OOD events")
+    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra environment for the services, e.g. HRC_SHIELD_WATCHDOG_S=0.08")
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--log-dir", type=Path, default=None)
     ns = p.parse_args(argv)
@@ -178,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     if not ns.keep_cell:
         env.update(CLEAR_CELL_ENV)
         args["pose2d"] = ["--ood-rate", "0"]
+    env.update(dict(kv.split("=", 1) for kv in ns.env))
     lab = Lab(["r", "a", "b"]) if use_lab else None
     port = 7447 if use_lab else _free_port()
     results: dict[str, Any] = {}
@@ -208,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = {
         "hosts": "netns: router on r, camera+pose2d on a, motion+shield+probe on b" if use_lab else f"loopback ({why_not})",
         "reps": ns.reps, "restart_delay_s": ns.restart_delay_s, "cut_s": ns.cut_s, "hang_s": ns.hang_s,
-        "hold_s": ns.hold_s, "stop_bound_ms": STOP_BOUND_MS, "recover_bound_s": RECOVER_BOUND_S,
+        "env": env, "hold_s": ns.hold_s, "gap_tolerance_s": ns.gap_tolerance_s, "stop_bound_ms": STOP_BOUND_MS, "recover_bound_s": RECOVER_BOUND_S,
         "cell": "default" if ns.keep_cell else f"shield {CLEAR_CELL_ENV} (off the person's path), pose2d --ood-rate 0",
         "definitions": __doc__,
         "machine": {"cpus": os.cpu_count(), "loadavg_start": os.getloadavg(), "platform": platform.platform()},

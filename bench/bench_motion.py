@@ -129,7 +129,7 @@ def main() -> None:
     out: dict[str, Any] = {
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
                     "cpus": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-                    "commit": commit},
+                    "commit": commit, "loadavg_start": list(os.getloadavg())},
         "horizons_ms": list(HORIZON_MS),
         "units": "MPJPE mm; NLL nats per 3-D point with metres",
         "notes": "mean11 = 11 S5 actions with both subactions (exact); mean13 = 13 available "
@@ -160,6 +160,7 @@ def main() -> None:
     final = args.models_dir / MODELS["deployment"]["final"]
     if final.is_file():
         out["latency_ms"] = latency(final, args.latency_calls)
+        out["latency_ms"]["loadavg_1min"] = os.getloadavg()[0]  # shared machine: context for p99
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
     report(out)
@@ -200,7 +201,8 @@ def report(out: dict[str, Any]) -> None:
     if "latency_ms" in out:
         lat = out["latency_ms"]
         lines.append(f"\nLatency batch 1, 1 thread, {lat['runtime']}: p50 {lat['p50']:.2f} ms, "
-                     f"p99 {lat['p99']:.2f} ms ({lat['calls']} calls)")
+                     f"p99 {lat['p99']:.2f} ms ({lat['calls']} calls; load average "
+                     f"{lat['loadavg_1min']:.1f} on {out['machine']['cpus']} CPUs)")
     print("\n".join(lines))  # noqa: T201 - a benchmark's table is its output
 
 

@@ -126,6 +126,12 @@ def timeline(cmds: Sequence[Event], end: float) -> list[Span]:
     return spans
 
 
+def with_slack(cmds: Sequence[Event], slack_s: float) -> list[Event]:
+    """Commands with ``valid_until`` extended by ``slack_s``: gaps shorter than that (scheduling
+    jitter of a loaded machine) do not count as a stop, e.g. when judging recovery."""
+    return [{**c, "valid_until": c["valid_until"] + slack_s} for c in cmds]
+
+
 def first_stop(spans: Sequence[Span], after: float) -> Span | None:
     """The span in which the executor is first stopped at or after ``after`` (t0 clipped to it)."""
     for sp in spans:

@@ -286,6 +286,7 @@ class Occupancy(Stamped):
     part_radii: F64  # [K+1, P] m (includes half the body-part thickness)
     fallback: bool = False  # True: ISO sets used because the model input is OOD / missing
     ood: bool = False
+    flags: list[str] = []  # advisory monitors, e.g. 'aci_drift' (never changes the certified sets)
 
     @model_validator(mode="after")
     def _check(self) -> "Occupancy":

@@ -48,3 +48,23 @@ def interval_cover(
         return None
     k = idx[-1]
     return centers[k], radii[k] + (t_b - t_offsets[k]) * v_max
+
+
+def interval_covers(
+    t_a: np.ndarray, t_b: np.ndarray, t_offsets: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+    valid: np.ndarray, v_max: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`interval_cover` for many intervals at once (``t_a``, ``t_b`` [I]): centres [I, ...],
+    radii [I, ...]. None if some interval has no valid step at or before its start."""
+    t_a, t_b = np.asarray(t_a, dtype=float), np.asarray(t_b, dtype=float)
+    if (t_b < t_a).any():
+        raise ValueError("interval end before start")
+    steps = np.nonzero(np.asarray(valid))[0]
+    if steps.size == 0:
+        return None
+    pos = np.searchsorted(np.asarray(t_offsets)[steps], t_a, side="right") - 1
+    if (pos < 0).any():
+        return None
+    k = steps[pos]
+    grow = (t_b - np.asarray(t_offsets)[k]) * v_max
+    return centers[k], radii[k] + grow.reshape(grow.shape + (1,) * (radii.ndim - 1))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from fractions import Fraction
 from pathlib import Path
 from typing import Literal
 
@@ -88,12 +89,12 @@ def conformal_rank(n: int, eps: float) -> int:
     Raises CalibrationError when the rank exceeds n (the set would have to be unbounded)."""
     if not 0.0 < eps < 1.0:
         raise ValueError(f"epsilon must be in (0, 1), got {eps}")
-    # Subtract a hair so (1 - 0.01) * 100 = 99.00000000000001 rounds to 99, not 100.
-    k = math.ceil((1.0 - eps) * (n + 1) - 1e-9)
+    # Exact rational arithmetic on the given float: (1 - 0.01) * 100 is 99.00000000000001 in floats.
+    k = math.ceil((1 - Fraction(eps)) * (n + 1))
     if k > n:
         raise CalibrationError(
             f"{n} calibration scores are too few for epsilon={eps}: need at least "
-            f"{math.ceil((1.0 - eps) / eps - 1e-9)}"
+            f"{math.ceil((1 - Fraction(eps)) / Fraction(eps))}"
         )
     return max(k, 1)
 
@@ -134,7 +135,7 @@ def calibrate_pooled(scores: np.ndarray, eps: float) -> np.ndarray:
     if n == 0:
         raise CalibrationError("no valid calibration cell")
     conformal_rank(n, eps)  # same minimum window count as per cell
-    k = min(math.ceil((1.0 - eps) * (n + 1) * flat.size / n - 1e-9), flat.size)
+    k = min(math.ceil((1 - Fraction(eps)) * (n + 1) * flat.size / n), flat.size)
     alpha = float(np.partition(flat, k - 1)[k - 1])
     return np.full(s.shape[1:], alpha)
 

@@ -44,9 +44,12 @@ def yaw_frame(poses: torch.Tensor, hips: tuple[int, int]) -> tuple[torch.Tensor,
     last = poses[:, -1]
     origin = (0.5 * (last[:, hips[0]] + last[:, hips[1]])).unsqueeze(1).unsqueeze(1)
     hv = last[:, hips[0]] - last[:, hips[1]]
-    norm = torch.sqrt(hv[:, 0] * hv[:, 0] + hv[:, 1] * hv[:, 1]).clamp(min=1e-9)
-    c = hv[:, 0] / norm
-    s = hv[:, 1] / norm
+    norm = torch.sqrt(hv[:, 0] * hv[:, 0] + hv[:, 1] * hv[:, 1])
+    # Degenerate hips (coincident, or hip vector vertical): keep the world yaw (identity).
+    ok = norm > 1e-6
+    safe = torch.where(ok, norm, torch.ones_like(norm))
+    c = torch.where(ok, hv[:, 0] / safe, torch.ones_like(norm))
+    s = torch.where(ok, hv[:, 1] / safe, torch.zeros_like(norm))
     zero = torch.zeros_like(c)
     one = torch.ones_like(c)
     rot = torch.stack(

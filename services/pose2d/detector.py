@@ -47,7 +47,15 @@ class StereoInput:
     seq: int
     cams: tuple[str, ...]
     images: dict[str, np.ndarray] = field(default_factory=dict)  # cam -> HxWx3 BGR uint8
-    truth: SimTruth | None = None
+    truth: SimTruth | None = None  # single-person ticks (kept for the one-person pipeline and tests)
+    truths: tuple[SimTruth, ...] = ()  # every simulated person of this tick (several-people scenes)
+
+    @property
+    def all_truths(self) -> tuple[SimTruth, ...]:
+        """The simulator truth of every person in this tick (``truths``, else ``truth``, else none)."""
+        if self.truths:
+            return self.truths
+        return (self.truth,) if self.truth is not None else ()
 
 
 @runtime_checkable
@@ -78,5 +86,5 @@ class ImageDetector:
 
 
 def best(dets: list[Detection2D]) -> Detection2D | None:
-    """The highest-scoring person of a view (single-person pipeline; association comes with issue 6)."""
+    """The highest-scoring person of a view (single-person pipeline; several people: association.py)."""
     return max(dets, key=lambda d: d.score) if dets else None

@@ -116,6 +116,7 @@ class SimulatedDetector:
         self.cams = {c.cam: c for c in calibration.cameras}
         self.log = logger or log
         self._people: dict[str, _Person] = {}
+        self._order_rng = np.random.default_rng([settings.seed, 0x5EED])
         self._p_start = start_probability(settings.ood_rate, 0.5 * (settings.event_frames_min + settings.event_frames_max))
         self.log.warning(
             "SIMULATED 2D DETECTOR: keypoints are simulator ground truth + synthetic noise, NOT detections "
@@ -149,9 +150,21 @@ class SimulatedDetector:
 
     # ------------------------------------------------------------------ detection
     def detect(self, tick: StereoInput) -> dict[str, list[Detection2D]]:
-        truth = tick.truth
-        if truth is None:
+        """Every simulated person of the tick, per view. The people's order in each view is shuffled
+        (seeded) and no detection names its person, so association cannot lean on the simulator."""
+        truths = tick.all_truths
+        if not truths:
             raise ValueError("the simulated detector needs simulator truth (SimTruth); it never reads images")
+        out: dict[str, list[Detection2D]] = {c: [] for c in tick.cams}
+        for truth in truths:
+            for c, dets in self._detect_person(tick, truth).items():
+                out[c].extend(dets)
+        for c in tick.cams:
+            if len(out[c]) > 1:
+                out[c] = [out[c][i] for i in self._order_rng.permutation(len(out[c]))]
+        return out
+
+    def _detect_person(self, tick: StereoInput, truth: SimTruth) -> dict[str, list[Detection2D]]:
         missing = [c for c in tick.cams if c not in truth.cams or c not in self.cams]
         if missing:
             raise ValueError(f"cameras {missing} not in the truth ({truth.cams}) or the calibration ({list(self.cams)})")

@@ -25,8 +25,13 @@ from services.pose2d.triangulation import (
 )
 from shared.codec import validate
 from shared.errors import WireError
-from shared.messages import Calibration, Pose3D
+from shared.messages import Calibration, Pose3D, SimTruth
 from shared.metrics import Counters
+
+
+def _box_size(box: np.ndarray) -> float:
+    """sqrt of the box area (px): the person's scale in the image."""
+    return float(np.sqrt(max((box[2] - box[0]) * (box[3] - box[1]), 1.0)))
 
 
 @dataclass(frozen=True)
@@ -71,11 +76,28 @@ class StereoPoseEstimator:
         self.tri_s: list[float] = []  # recent triangulation times (undistort + DLT + propagation)
 
     # ------------------------------------------------------------------ cross-view calibration
+    def _matching_truth(self, d1: Detection2D, d2: Detection2D, truths: tuple[SimTruth, ...]) -> SimTruth | None:
+        """The simulated person both views' detections belong to (nearest in both images, within a
+        tenth of the box size), or None. Evaluation/calibration only: the detections never name it."""
+        i1, i2 = self.cams
+        best_t, best_d = None, np.inf
+        for t in truths:
+            if i1 not in t.cams or i2 not in t.cams:
+                continue
+            e1 = np.median(np.linalg.norm(d1.keypoints - t.joints2d[t.cams.index(i1)], axis=1))
+            e2 = np.median(np.linalg.norm(d2.keypoints - t.joints2d[t.cams.index(i2)], axis=1))
+            size = min(_box_size(d1.box), _box_size(d2.box))
+            if max(e1, e2) < 0.1 * size and e1 + e2 < best_d:
+                best_t, best_d = t, e1 + e2
+        return best_t
+
     def _calibrate(self, tick: StereoInput, d1: Detection2D, d2: Detection2D) -> None:
         """Feed a non-OOD frame with truth into the calibration set; switch models once it is full."""
-        if self.calibrator is None or self.calibrator.done or tick.truth is None or d1.ood or d2.ood:
+        if self.calibrator is None or self.calibrator.done or not tick.all_truths or d1.ood or d2.ood:
             return
-        t = tick.truth
+        t = self._matching_truth(d1, d2, tick.all_truths)
+        if t is None:
+            return
         z1 = normalised_residuals(d1.keypoints, t.joints2d[t.cams.index(self.cams[0])], d1.cov)
         z2 = normalised_residuals(d2.keypoints, t.joints2d[t.cams.index(self.cams[1])], d2.cov)
         ok = t.in_view[t.cams.index(self.cams[0])] & t.in_view[t.cams.index(self.cams[1])]
@@ -91,39 +113,45 @@ class StereoPoseEstimator:
         """The pose of ``human`` at this tick; ``source`` is the detector backend's tag (kept even when
         nobody was detected, so a simulated run is never mistaken for a real one)."""
         d1, d2 = best(dets.get(self.cams[0], [])), best(dets.get(self.cams[1], []))
+        return self.estimate_pair(tick, d1, d2, human, source)
+
+    def estimate_pair(self, tick: StereoInput, d1: Detection2D | None, d2: Detection2D | None, human: str,
+                      source: str, extra_reasons: tuple[str, ...] = ()) -> Pose3D:
+        """The pose from one person's detection in each view (either may be None: missing_person);
+        ``extra_reasons`` (e.g. from the cross-view association) make a pose with joints OOD."""
         views = [d for d in (d1, d2) if d is not None]
         scores = [d.ood_score for d in views if d.ood_score is not None]
         score = max(scores) if scores else None
         if d1 is None or d2 is None:
             missing = [c for c, d in zip(self.cams, (d1, d2)) if d is None]
-            return self._ood(tick, human, source, "missing_person", score, detail=f"no person in {missing}")
+            return self.ood_pose(tick, human, source, "missing_person", score, detail=f"no person in {missing}")
         self._calibrate(tick, d1, d2)
         t0 = time.perf_counter()
         c1, c2 = self.model.scale_covariances(d1.cov, d2.cov)
         uv1, c1 = undistort_with_cov(d1.keypoints, c1, self.cam1.K, self.cam1.dist)
         uv2, c2 = undistort_with_cov(d2.keypoints, c2, self.cam2.K, self.cam2.dist)
-        reasons = sorted({d.ood_reason or "detector_ood" for d in views if d.ood})
+        reasons = sorted({d.ood_reason or "detector_ood" for d in views if d.ood} | set(extra_reasons))
         try:
             X, C = triangulate(self.P1, self.P2, uv1, uv2, c1, c2, cross=self.model.r12, eps=self.s.eps_m)
         except np.linalg.LinAlgError:  # degenerate geometry (rays parallel): no point at all
-            return self._ood(tick, human, source, ",".join(reasons + ["triangulation_singular"]), score)
+            return self.ood_pose(tick, human, source, ",".join(reasons + ["triangulation_singular"]), score)
         self.tri_s.append(time.perf_counter() - t0)
         del self.tri_s[:-2000]
         check = check_triangulation(X, C, projective_depths(self.P1, self.P2, X), self.s.max_abs_m, self.s.max_std_m)
         if not check.ok:  # no joints at all: nothing absurd or non-finite leaves this service
-            return self._ood(tick, human, source, ",".join(reasons + [f"triangulation_{check.reason}"]), score)
+            return self.ood_pose(tick, human, source, ",".join(reasons + [f"triangulation_{check.reason}"]), score)
         if np.minimum(d1.confidence, d2.confidence).min() < self.s.min_confidence:
             reasons.append("low_confidence")
         try:
             pose = validate(Pose3D, dict(seq=tick.seq, stamp=tick.stamp, human=human, joints=X, covs=C,
                                          ood=bool(reasons), ood_score=score, ood_reason=",".join(reasons), source=source))
         except WireError as err:  # e.g. a covariance the contract refuses: never publish it as valid
-            return self._ood(tick, human, source, f"invalid_{err.reason}", score, detail=err.detail)
+            return self.ood_pose(tick, human, source, f"invalid_{err.reason}", score, detail=err.detail)
         if pose.ood:
             self.counters.inc("ood." + pose.ood_reason)
         return pose
 
-    def _ood(self, tick: StereoInput, human: str, source: str, reason: str, score: float | None, detail: str = "") -> Pose3D:
+    def ood_pose(self, tick: StereoInput, human: str, source: str, reason: str, score: float | None, detail: str = "") -> Pose3D:
         self.counters.inc("ood." + reason)
         if detail:
             self.log.debug("pose seq=%d OOD %s: %s", tick.seq, reason, detail)

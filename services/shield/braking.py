@@ -69,30 +69,23 @@ def brake_phases(sd: float, sdd: float, lim: ScalingLimits) -> list[Phase]:
 def step_phases(state: PathState, target: float, dur: float, lim: ScalingLimits, substep: float = 1e-3) -> list[Phase]:
     """Constant-jerk substeps over ``dur`` steering sdot toward ``target`` without overshoot.
 
-    reach = sdot + sddot |sddot| / (2 J) is where sdot ends if sddot is ramped to 0 at full jerk; each
-    substep takes the jerk (within +-J and the acceleration bound) whose reach after the substep is
-    closest to the target. reach grows monotonically with the jerk, so bisection finds it."""
+    reach = sdot + sddot |sddot| / (2 J) is where sdot ends if sddot is ramped to 0 at full jerk. Each
+    substep (length h) takes the end acceleration a that puts reach exactly on the target,
+        a |a| / (2 J) + a h / 2 + (sdot + sddot h / 2 - target) = 0   (monotone in a: one root),
+    clipped to the jerk and acceleration bounds."""
     A, J = lim.A, lim.J
     phases: list[Phase] = []
     st = state
     n = max(1, round(dur / substep))
     h = dur / n
-
-    def reach_after(j: float) -> float:
-        a = st.sdd + j * h
-        return st.sd + st.sdd * h + j * h * h / 2 + a * abs(a) / (2 * J)
-
     for _ in range(n):
-        lo, hi = max(-J, (-A - st.sdd) / h), min(J, (A - st.sdd) / h)
-        if reach_after(hi) <= target:
-            jerk = hi
-        elif reach_after(lo) >= target:
-            jerk = lo
+        c = st.sd + st.sdd * h / 2 - target
+        if c <= 0:
+            a = J * (-h / 2 + math.sqrt(h * h / 4 - 2 * c / J))
         else:
-            for _ in range(40):
-                mid = 0.5 * (lo + hi)
-                lo, hi = (mid, hi) if reach_after(mid) < target else (lo, mid)
-            jerk = 0.5 * (lo + hi)
+            a = J * (h / 2 - math.sqrt(h * h / 4 + 2 * c / J))
+        lo, hi = max(-J, (-A - st.sdd) / h), min(J, (A - st.sdd) / h)
+        jerk = min(max((a - st.sdd) / h, lo), hi)
         nxt = advance(st, h, jerk)
         if nxt.sd < 0:  # never drive backwards along the path: brake exactly instead
             return phases + brake_phases(st.sd, st.sdd, lim)

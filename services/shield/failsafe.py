@@ -21,9 +21,10 @@ import numpy as np
 from services.shield import panda
 from services.shield.braking import PathState, ScalingLimits, advance, brake_phases, step_phases
 from services.shield.robot import Plan
-from services.shield.separation import HumanSet, interval_capsules
+from services.shield.separation import HumanSet
 from services.shield.trajectory import NominalPath
 from shared.capsules import segment_segment_distance
+from shared.reachability import interval_covers
 
 EXACT_BAND_M = 0.3  # reported margin: pairs whose broad-phase bound is this close get the exact distance
 Tube = tuple[np.ndarray, np.ndarray, np.ndarray]  # a [K, N, 3], b [K, N, 3], r [K, N]
@@ -71,108 +72,129 @@ class Failsafe:
         k = max(1, math.ceil(end / self.interval_s - 1e-9))
         return np.minimum(np.arange(k + 1) * self.interval_s, end)
 
-    def robot_tube(self, plan: Plan) -> Tube:
-        """Swept link capsules per interval until rest: a, b [K, L, 3], r [K, L]."""
-        t = self.interval_ends(plan.end)
-        q, _ = plan.joints(t)
-        p = panda.chain_points(q)  # [K+1, 10, 3]
-        dt = np.diff(t)[:, None]
+    def robot_tubes(self, plans: list[Plan]) -> tuple[Tube, np.ndarray]:
+        """Swept link capsules per interval until rest for all plans at once: a, b [C, K, L, 3],
+        r [C, K, L] and the mask [C, K] of real intervals (shorter plans are padded)."""
+        ends = [self.interval_ends(p.end) for p in plans]
+        k = max(len(t) for t in ends) - 1
+        t = np.stack([np.concatenate([e, np.full(k + 1 - len(e), e[-1])]) for e in ends])  # [C, K+1]
+        q = np.concatenate([p.joints(ti)[0] for p, ti in zip(plans, t)])  # [C (K+1), dof]
+        pts = panda.chain_points(q).reshape(len(plans), k + 1, -1, 3)
+        dt = np.diff(t, axis=1)[:, :, None]
         slack = self.alpha * dt**2 / 8.0
 
         def balls(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            x = p[:, idx]
-            return 0.5 * (x[1:] + x[:-1]), 0.5 * np.linalg.norm(x[1:] - x[:-1], axis=-1) + slack
+            x = pts[:, :, idx]
+            return 0.5 * (x[:, 1:] + x[:, :-1]), 0.5 * np.linalg.norm(x[:, 1:] - x[:, :-1], axis=-1) + slack
 
         ca, ra = balls(panda.LINK_A)
         cb, rb = balls(panda.LINK_B)
-        return ca, cb, panda.LINK_R[None] + np.maximum(ra, rb)
+        mask = np.arange(k)[None] < np.array([len(e) - 1 for e in ends])[:, None]
+        return (ca, cb, panda.LINK_R + np.maximum(ra, rb)), mask
+
+    def robot_tube(self, plan: Plan) -> Tube:
+        """Swept link capsules per interval until rest of one plan: a, b [K, L, 3], r [K, L]."""
+        (a, b, r), _ = self.robot_tubes([plan])
+        return a[0], b[0], r[0]
 
     def human_tube(self, humans: list[TrackedHuman], k: int) -> Tube | None:
-        """Human capsules for intervals 0..k-1 from now, padded per interval: [k, N, ...]."""
-        rows: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = [[] for _ in range(k)]
-        for h in humans:
-            for i in range(k):
-                caps = interval_capsules(h.set, h.age + i * self.interval_s, h.age + (i + 1) * self.interval_s, h.v)
-                if caps is None:
-                    return None
-                rows[i].append(caps)
+        """Human capsules for intervals 0..k-1 from now: a, b [k, N, 3], r [k, N] (N = persons x
+        parts); each interval's set is the latest valid step at its start grown to its end."""
         if not humans:
             return (np.zeros((k, 1, 3)), np.zeros((k, 1, 3)), np.full((k, 1), -np.inf))  # nothing to hit
-        cat = [tuple(np.concatenate(x, axis=0) for x in zip(*r)) for r in rows]
-        n = max(c[2].shape[0] for c in cat)
-        pad = [tuple(np.concatenate([x, np.repeat(x[:1], n - x.shape[0], axis=0)]) for x in c) for c in cat]
-        return tuple(np.stack(x) for x in zip(*pad))  # type: ignore[return-value]
+        ta = np.arange(k) * self.interval_s
+        parts = []
+        for h in humans:
+            cov = interval_covers(h.age + ta, h.age + ta + self.interval_s, h.set.t_offsets, h.set.seg,
+                                  h.set.radii, h.set.valid, h.v)
+            if cov is None:
+                return None
+            parts.append(cov)
+        seg = np.concatenate([c[0] for c in parts], axis=1)  # [k, N, 2, 3]
+        return seg[:, :, 0], seg[:, :, 1], np.concatenate([c[1] for c in parts], axis=1)
 
-    def clearances(self, robot: Tube, human: Tube, band_m: float = 0.0, early: bool = True) -> np.ndarray:
-        """Smallest clearance per interval [K] (robot tube of K intervals, human tube of >= K).
+    def clearances(self, robot: Tube, human: Tube, band_m: float = 0.0) -> np.ndarray:
+        """Certified per-interval clearance [C, K] of robot tubes [C, K, L] against a human tube [>=K, N].
 
-        Broad phase: |m_r - m_h| - (l_r + l_h) / 2 - r_r - r_h (midpoints m, lengths l) is a lower
-        bound of each pair's clearance; the exact segment distance is computed only for pairs whose
-        bound is within ``band_m`` of the margin, the rest report their bound (still a lower bound,
-        so a verification decision is never made on an over-estimate). Without a band, a candidate
-        refuted by an upper bound returns early: only its refuted intervals carry values then."""
-        k = robot[2].shape[0]
-        ha, hb, hr = (x[:k] for x in human)
+        A value > margin certifies that every pair of the interval is farther apart than the
+        margin; a value <= margin certifies that some pair is not. Per pair: the broad-phase lower
+        bound |m_r - m_h| - b_r - b_h (midpoints m, bounding-ball radii b) passes it when above the
+        margin; the upper bound |m_r - m_h| - r_r - r_h fails it when at or below; only pairs in
+        between (and, for reporting, pairs within ``band_m`` above the margin) get the exact segment
+        distance. An interval with a certified failing pair takes that pair's upper bound."""
+        k = robot[2].shape[1]
+        ha, hb, hr = (x[None, :k] for x in human)  # [1, K, N, ...]
         ra, rb, rr = robot
         mr, mh = 0.5 * (ra + rb), 0.5 * (ha + hb)
-        lr = 0.5 * np.linalg.norm(rb - ra, axis=-1) + rr  # [K, L] bounding-ball radius
-        lh = 0.5 * np.linalg.norm(hb - ha, axis=-1) + hr  # [K, N]
-        dm = np.linalg.norm(mr[:, :, None] - mh[:, None], axis=-1)
-        if band_m <= 0.0 and early:
-            # Upper bound (midpoint distance minus radii): a pair already at or below the margin
-            # decides the candidate without exact distances. Report it as the interval's value.
-            ub = dm - rr[:, :, None] - hr[:, None]
-            hit = (ub <= self.margin_m).any(axis=(1, 2))
-            if hit.any():
-                return np.where(hit, ub.min(axis=(1, 2)), np.inf)
-        c = dm - lr[:, :, None] - lh[:, None]
-        near = np.nonzero(c <= self.margin_m + band_m)
-        if near[0].size:
-            i, l, n = near
-            d = segment_segment_distance(ra[i, l], rb[i, l], ha[i, n], hb[i, n])
-            c[near] = d - rr[i, l] - hr[i, n]
-        return c.min(axis=(1, 2))
+        br = 0.5 * np.linalg.norm(rb - ra, axis=-1) + rr  # [C, K, L]
+        bh = 0.5 * np.linalg.norm(hb - ha, axis=-1) + hr  # [1, K, N]
+        dm = np.linalg.norm(mr[:, :, :, None] - mh[:, :, None], axis=-1)  # [C, K, L, N]
+        lb = dm - br[..., None] - bh[:, :, None]
+        ub = dm - rr[..., None] - hr[:, :, None]
+        fail = ub <= self.margin_m
+        interval_fail = fail.any(axis=(2, 3))  # [C, K]
+        c = lb.copy()
+        todo = (lb <= self.margin_m + band_m) & ~fail & ~interval_fail[:, :, None, None]
+        idx = np.nonzero(todo)
+        if idx[0].size:
+            ci, ki, li, ni = idx
+            d = segment_segment_distance(ra[ci, ki, li], rb[ci, ki, li], ha[0, ki, ni], hb[0, ki, ni])
+            c[idx] = d - rr[ci, ki, li] - hr[0, ki, ni]
+        out = c.min(axis=(2, 3))
+        return np.where(interval_fail, np.where(fail, ub, np.inf).min(axis=(2, 3)), out)
+
+    def _groups(self, humans: list[TrackedHuman], k: int) -> list[tuple[Tube, Tube | None]] | None:
+        """Human tubes for k intervals: one (all persons) or, with second models, (main, alt) per person."""
+        if not any(h.alt is not None for h in humans):
+            tube = self.human_tube(humans, k)
+            return None if tube is None else [(tube, None)]
+        groups: list[tuple[Tube, Tube | None]] = []
+        for h in humans:
+            main = self.human_tube([h], k)
+            alt = None if h.alt is None else self.human_tube([TrackedHuman(h.alt, h.age, h.v)], k)
+            if main is None and alt is None:
+                return None
+            groups.append((main, alt) if main is not None else (alt, None))  # type: ignore[arg-type]
+        return groups
+
+    def _verify(self, plans: list[Plan], groups: list[tuple[Tube, Tube | None]], band_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(passed [C], smallest certified clearance [C]) of moving plans, in one batch."""
+        robot, mask = self.robot_tubes(plans)
+        worst = np.full(mask.shape, np.inf)
+        for main, alt in groups:
+            c = self.clearances(robot, main, band_m)
+            if alt is not None:
+                c = np.maximum(c, self.clearances(robot, alt, band_m))
+            worst = np.minimum(worst, c)
+        worst = np.where(mask, worst, np.inf)
+        return (worst > self.margin_m).all(axis=1), worst.min(axis=1)
 
     def cycle(self, state: PathState, humans: list[TrackedHuman], max_level: float = 1.0) -> CycleResult:
         """Fastest verified candidate with level <= max_level (or none).
 
-        A person with a second model (``alt``) is missed if the robot misses *either* model in an
-        interval (SaRA's rule for several human models): the person is inside both sets unless one
-        of them fails, so a miss fails only with P(outside A) + P(outside B)."""
+        The fastest candidate is verified alone first (usually enough when people are far), with
+        exact distances within ``EXACT_BAND_M`` for the reported margin; the slower ones in one
+        batch only if it fails. A person with a second model (``alt``) is missed if the robot
+        misses *either* model in an interval (SaRA's rule for several human models): the person is
+        inside both sets unless one of them fails, so a miss fails only with P(outside A) +
+        P(outside B)."""
         plans = [self.candidate(state, lv) for lv in self.levels if lv <= max_level + 1e-12]
-        k_max = max(len(self.interval_ends(p.end)) - 1 for p in plans)
-        groups: list[tuple[Tube, Tube | None]] = []
-        if any(h.alt is not None for h in humans):
-            for h in humans:
-                main = self.human_tube([h], k_max)
-                alt = None if h.alt is None else self.human_tube([TrackedHuman(h.alt, h.age, h.v)], k_max)
-                if main is None and alt is None:
-                    return CycleResult(None, 0.0, None, 0)
-                groups.append((main, alt) if main is not None else (alt, None))  # type: ignore[arg-type]
-        else:
-            tube = self.human_tube(humans, k_max)
-            if tube is None:
-                return CycleResult(None, 0.0, None, 0)
-            groups.append((tube, None))
-        clearance = None
-        for n, plan in enumerate(plans, start=1):
-            if plan.end <= 0.0:  # already at rest and staying there: nothing can be hit by motion
-                return CycleResult(plan, plan.target, clearance, n)
-            robot = self.robot_tube(plan)
-            band = EXACT_BAND_M if n == 1 else 0.0
-            worst: np.ndarray | None = None
-            for main, alt in groups:
-                if alt is None:
-                    c = self.clearances(robot, main, band)
-                else:
-                    c = np.maximum(self.clearances(robot, main, band, early=False),
-                                   self.clearances(robot, alt, band, early=False))
-                worst = c if worst is None else np.minimum(worst, c)
-                if n > 1 and (c <= self.margin_m).any():
-                    break  # refuted by this person; the others cannot save it
-            assert worst is not None
-            if n == 1:  # reported margin: the fastest candidate's (exact within the band)
-                clearance = float(worst.min()) if np.isfinite(worst.min()) else None
-            if (worst > self.margin_m).all():
-                return CycleResult(plan, plan.target, clearance, n)
-        return CycleResult(None, 0.0, clearance, len(plans))
+        moving = [p for p in plans if p.end > 0.0]
+        if not moving or plans[0].end <= 0.0:  # at rest and staying: nothing can be hit by motion
+            return CycleResult(plans[0], plans[0].target, None, 1)
+        k_max = max(len(self.interval_ends(p.end)) - 1 for p in moving)
+        groups = self._groups(humans, k_max)
+        if groups is None:
+            return CycleResult(None, 0.0, None, 0)
+        first = self._verify(moving[:1], groups, EXACT_BAND_M)
+        clearance = float(first[1][0]) if np.isfinite(first[1][0]) else None
+        if first[0][0]:
+            return CycleResult(moving[0], moving[0].target, clearance, 1)
+        if len(moving) > 1:
+            rest = self._verify(moving[1:], groups, 0.0)
+            for i in np.nonzero(rest[0])[0][:1]:
+                return CycleResult(moving[1 + i], moving[1 + i].target, clearance, len(moving))
+        at_rest = [p for p in plans if p.end <= 0.0]
+        if at_rest:  # already at rest: the standstill candidate is verified by definition
+            return CycleResult(at_rest[0], 0.0, clearance, len(plans))
+        return CycleResult(None, 0.0, clearance, len(moving))

@@ -52,6 +52,9 @@ def standstill(path: NominalPath, s: float = 0.0) -> Plan:
 
 
 class RobotInterface(Protocol):
+    plan: Plan  # the plan being executed
+    t: float  # time since that plan started (s)
+
     def execute(self, plan: Plan) -> None:
         """Replace the plan being executed (plan time 0 = now)."""
 

@@ -84,15 +84,6 @@ def window_capsules(h: HumanSet, tau_a: float, tau_b: float, v: float) -> tuple[
     return seg[:, 0], seg[:, 1], np.concatenate(rads)
 
 
-def interval_capsules(h: HumanSet, tau_a: float, tau_b: float, v: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """One capsule per part covering [tau_a, tau_b] (latest valid step <= tau_a grown to tau_b): the
-    cheaper cover the failsafe uses for its short (20 ms) intervals. None without a valid step."""
-    cover = interval_cover(tau_a, tau_b, h.t_offsets, h.seg, h.radii, h.valid, v)
-    if cover is None:
-        return None
-    return cover[0][:, 0], cover[0][:, 1], cover[1]
-
-
 def min_separation(h: HumanSet, robot: RobotCapsules, tau_a: float, tau_b: float, v: float) -> Separation | None:
     """Minimum clearance between ``robot`` (valid over the whole window) and person ``h`` over
     [tau_a, tau_b] at speed bound ``v``; None when the occupancy cannot cover the window."""

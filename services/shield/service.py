@@ -41,6 +41,7 @@ class Tick:
     plan_q: np.ndarray
     capsules: RobotCapsules
     checked: int = 0
+    sp_m: float | None = None  # ISO/TS 15066 S_p for the robot's current speed (None: configured)
 
 
 class WorkspaceMode:
@@ -69,13 +70,21 @@ class PandaMode:
         if res is not None and res.plan is not None:
             self.robot.execute(res.plan)
         override = res.level if res is not None and res.plan is not None else 0.0
-        plan, t_now = self.robot.plan, getattr(self.robot, "t", 0.0)
+        plan, t_now = self.robot.plan, self.robot.t
         rest = max(plan.end - t_now, 0.0)
-        rel = np.arange(0.0, rest + self.cfg.plan_sample_s, self.cfg.plan_sample_s)
+        # samples every plan_sample_s, the exact end, and one more at rest (the plan holds there)
+        h = self.cfg.plan_sample_s
+        rel = np.concatenate([np.arange(0.0, rest, h), [rest, rest + h]])
         q, _ = plan.joints(t_now + rel)
         qc, _ = self.robot.joints()
         a, b, r = panda.link_capsules(qc[None])
-        return Tick(verdict, override, rel, q, RobotCapsules(a[0], b[0], r), res.checked if res else 0)
+        # S_p with the robot's actual fastest point speed and the plan's remaining time to rest
+        pts = panda.chain_points(plan.joints(t_now + np.array([0.0, 1e-3]))[0])
+        v_r = float(np.linalg.norm(pts[1] - pts[0], axis=-1).max() / 1e-3)
+        sp = protective_separation_distance(
+            self.cfg.v_human, self.cfg.reaction_time_s, rest, v_r, self.cfg.sp_stopping_distance_m,
+            self.cfg.sp_intrusion_m, self.cfg.sp_sensing_uncertainty_m, self.cfg.sp_robot_uncertainty_m)
+        return Tick(verdict, override, rel, q, RobotCapsules(a[0], b[0], r), res.checked if res else 0, sp)
 
 
 def make_mode(cfg: ShieldSettings) -> WorkspaceMode | PandaMode:
@@ -101,7 +110,7 @@ def make_status(cfg: ShieldSettings, seq: int, now: float, tick: Tick, timer: Cy
     v, robot = tick.verdict, tick.capsules
     return ShieldStatus(
         seq=seq, stamp=now, robot=cfg.robot, state=v.state, reason=v.text, data_age_s=v.data_age_s,
-        min_separation_m=v.clearance_m, sp_iso_m=sp, link_a=robot.a, link_b=robot.b, link_r=robot.r,
+        min_separation_m=v.clearance_m, sp_iso_m=sp if tick.sp_m is None else tick.sp_m, link_a=robot.a, link_b=robot.b, link_r=robot.r,
         cycle_ms_p50=p50, cycle_ms_p99=p99, counters=counters, humans=humans)
 
 

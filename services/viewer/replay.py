@@ -6,7 +6,6 @@ recorded, so consumers re-validate them, and stale stamps are rejected as such).
 from __future__ import annotations
 
 import argparse
-import logging
 import signal
 import threading
 import time

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -18,7 +19,7 @@ import zenoh
 
 from deploy.gen_credentials import write_credentials
 from shared import healthcheck, keys
-from shared.zenoh_session import ZenohConfig, build_config, open_session
+from shared.zenoh_session import ZenohConfig, build_config
 from tests.conftest import ROOT, free_port
 
 ROUTER_CONFIG = ROOT / "deploy" / "zenoh" / "router.json5"
@@ -208,3 +209,58 @@ def test_compose_mounts_acl_and_gives_each_service_an_identity() -> None:
         svc = services[name]
         assert svc["environment"]["HRC_ZENOH_USER"] == name
         assert svc["healthcheck"]["test"][-1] == name
+
+
+def _tls_conf(tls_dir: Path, mode: str, endpoint: str, key: Path, cert: Path) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    side = "listen" if mode == "router" else "connect"
+    c.insert_json5(f"{side}/endpoints", json.dumps([endpoint]))
+    if mode != "router":
+        c.insert_json5("connect/timeout_ms", "3000")
+    c.insert_json5("transport/link/tls", json.dumps({
+        "root_ca_certificate": str(tls_dir / "ca.pem"), "enable_mtls": True,
+        f"{side}_private_key": str(key), f"{side}_certificate": str(cert)}))
+    return c
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed: no TLS certificates")
+def test_generated_tls_certificates_work_and_foreign_ones_are_refused(tmp_path: Path) -> None:
+    from deploy.gen_credentials import write_tls
+
+    assert write_tls(tmp_path, ["motion", "observer"], ["localhost", "127.0.0.1"])
+    t = tmp_path / "tls"
+    ep = f"tls/localhost:{free_port()}"
+    router = zenoh.open(_tls_conf(t, "router", ep, t / "router.key", t / "router.pem"))
+    opened: list[zenoh.Session] = []
+    try:
+        col = Collector()
+        obs = zenoh.open(_tls_conf(t, "client", ep, t / "observer.key", t / "observer.pem"))
+        opened.append(obs)
+        sub = obs.declare_subscriber("hrc/**", col)
+        pub = zenoh.open(_tls_conf(t, "client", ep, t / "motion.key", t / "motion.pem"))
+        opened.append(pub)
+        time.sleep(0.5)
+        pub.put(keys.occupancy("h0"), b"over tls")
+        assert _until(lambda: col.payloads("hrc/") == [b"over tls"], 3.0)
+        sub.undeclare()
+        # a certificate from another CA, even with the right common name, is refused at open
+        subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                        "-nodes", "-keyout", str(tmp_path / "evil.key"), "-out", str(tmp_path / "evil.pem"),
+                        "-days", "2", "-subj", "/CN=motion"], check=True, capture_output=True)
+        with pytest.raises(zenoh.ZError):
+            opened.append(zenoh.open(_tls_conf(t, "client", ep, tmp_path / "evil.key", tmp_path / "evil.pem")))
+    finally:
+        for s in opened:
+            s.close()
+        router.close()
+
+
+def _until(cond, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return bool(cond())

@@ -13,7 +13,7 @@ import pytest
 from bench.bench_faults import CLEAR_CELL_ENV  # cell the person never nears: every STOP is a fault's
 from deploy.netns import Lab, unavailable_reason
 from deploy.pipeline import Deployment
-from deploy.probe import first_moving, first_stop, timeline
+from deploy.probe import first_moving, first_stop, timeline, with_slack
 from services.shield.config import ShieldSettings
 
 WHY_NOT = unavailable_reason()
@@ -62,17 +62,23 @@ def _moving_for(d: Deployment, hold_s: float, timeout_s: float) -> None:
         pytest.fail(f"executor never allowed to move for {hold_s} s; last spans {sp[-3:]}; logs in {d.log_dir}")
 
 
-def _check(d: Deployment, t_fault: float, t_back: float, what: str) -> tuple[float, float]:
-    stop = d.wait_for(lambda: first_stop(timeline(d.select("cmd", t_fault - 1.0), time.time()), t_fault), 3.0)
-    assert stop is not None, f"{what}: executor never stopped"
-    t_rec = d.wait_for(lambda: first_moving(timeline(d.select("cmd", t_back - 1.0), time.time()), t_back, HOLD_S),
-                       RECOVER_BOUND_S + HOLD_S + 1.0)
+def _check(d: Deployment, t_fault: float, t_back: float, what: str, by_expiry: bool = False) -> None:
+    """STOP: the shield's STOP command (or, when its commands cannot arrive, the executor's expiry)
+    within the bound; recovery: the shield lets the robot move for HOLD_S (gaps < 100 ms are jitter)."""
+    if by_expiry:
+        stop = d.wait_for(lambda: first_stop(timeline(d.select("cmd", t_fault - 1.0), time.time()), t_fault), 3.0)
+        t_stop, why = (stop.t0, stop.reason) if stop else (None, "")
+    else:
+        cmd = d.wait_for(lambda: d.select("cmd", t_fault, lambda c: c["state"] == "STOP")[:1], 3.0)
+        t_stop, why = (cmd[0]["t"], cmd[0]["reason"]) if cmd else (None, "")
+    assert t_stop is not None, f"{what}: no STOP; logs {d.log_dir}"
+    t_rec = d.wait_for(lambda: first_moving(timeline(with_slack(d.select("cmd", t_back - 1.0), 0.07), time.time()),
+                                            t_back, HOLD_S), RECOVER_BOUND_S + HOLD_S + 1.0)
     assert t_rec is not None, f"{what}: no recovery within {RECOVER_BOUND_S + 1.0} s of {t_back:.3f}; logs {d.log_dir}"
-    to_stop, to_rec = stop.t0 - t_fault, max(t_rec - t_back, 0.0)
-    print(f"{what}: stopped after {1e3 * to_stop:.1f} ms ({stop.reason[:40]}), moving again {to_rec:.2f} s after back")
+    to_stop, to_rec = t_stop - t_fault, max(t_rec - t_back, 0.0)
+    print(f"{what}: STOP after {1e3 * to_stop:.1f} ms ({why[:40]}), moving again {to_rec:.2f} s after back")
     assert to_stop <= STOP_BOUND_S, f"{what}: STOP after {to_stop:.3f} s > {STOP_BOUND_S:.3f} s"
     assert to_rec <= RECOVER_BOUND_S, f"{what}: recovery {to_rec:.2f} s > {RECOVER_BOUND_S} s"
-    return to_stop, to_rec
 
 
 def test_cut_link_of_the_camera_host(dep: Deployment) -> None:
@@ -80,10 +86,7 @@ def test_cut_link_of_the_camera_host(dep: Deployment) -> None:
     t_f = dep.cut("a")
     time.sleep(1.5)  # longer than the 1 s lease: the router drops a's session
     t_back = dep.restore("a")
-    _, _ = _check(dep, t_f, t_back, "cut link a")
-    # The shield said why: a data-path STOP (watchdog / OOD from motion's watchdog), not an expiry.
-    stop = first_stop(timeline(dep.select("cmd", t_f - 1.0), time.time()), t_f)
-    assert stop is not None and stop.reason != "expired"
+    _check(dep, t_f, t_back, "cut link a")
 
 
 def test_kill_camera_host(dep: Deployment) -> None:
@@ -100,4 +103,4 @@ def test_restart_router(dep: Deployment) -> None:
     t_f = dep.kill("router")
     back = dep.wait_for(lambda: dep.select("alive", t_f + 0.05, lambda e: e["kind"] == "PUT"), 20.0)
     assert back, f"nobody reconnected to the restarted router; logs {dep.log_dir}"
-    _check(dep, t_f, back[0]["t"], "restart router")
+    _check(dep, t_f, back[0]["t"], "restart router", by_expiry=True)

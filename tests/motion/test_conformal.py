@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -53,8 +54,8 @@ def _coverage_band(n_cal: int, eps: float, n_test: int, tail: float) -> tuple[fl
 @given(n=st.integers(1, 5000), eps=st.floats(1e-4, 0.5))
 @settings(max_examples=200, deadline=None)
 def test_rank_is_smallest_with_enough_mass(n: int, eps: float) -> None:
-    """Brute force: the rank is the smallest k with k/(n+1) >= 1 - eps (or it raises)."""
-    ks = [k for k in range(1, n + 1) if k / (n + 1) >= 1 - eps - 1e-12]
+    """Brute force: the rank is the smallest k with k/(n+1) >= 1 - eps, exactly (or it raises)."""
+    ks = [k for k in range(1, n + 1) if Fraction(k, n + 1) >= 1 - Fraction(eps)]
     if not ks:
         with pytest.raises(cf.CalibrationError):
             cf.conformal_rank(n, eps)

@@ -42,3 +42,10 @@ def test_learned_predictor_protocol() -> None:
     assert np.linalg.eigvalsh(cov).min() > 0
     mean2, _ = pred.predict(poses, np.broadcast_to(1e-4 * np.eye(3), (50, 13, 3, 3)).copy())
     assert np.isfinite(mean2).all()
+
+
+def test_degenerate_probe_input_is_spd() -> None:
+    """The motion service probes with all-zero poses: canonicalisation must fall back to identity."""
+    pred = LearnedPredictor(_model())
+    mean, cov = pred.predict(np.zeros((50, 13, 3)), np.broadcast_to(np.eye(3) * 1e-4, (50, 13, 3, 3)).copy())
+    assert np.isfinite(mean).all() and np.linalg.eigvalsh(cov).min() > 0

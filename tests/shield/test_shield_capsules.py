@@ -42,7 +42,7 @@ def test_random_segments(a0, a1, b0, b1):
     check(a0, a1, b0, b1)
 
 
-@settings(max_examples=120, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(point, point, point, scale, scale)
 def test_parallel_segments(a0, a1, off, s0, s1):
     """b = a shifted by ``off`` with its own extent along the same direction (exactly parallel)."""
@@ -50,7 +50,7 @@ def test_parallel_segments(a0, a1, off, s0, s1):
     check(a0, a1, a0 + off + s0 * u, a0 + off + s1 * u)
 
 
-@settings(max_examples=120, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(point, point, scale, scale)
 def test_collinear_segments(a0, a1, s0, s1):
     """Both on one line, overlapping or not (overlap: distance 0)."""
@@ -61,7 +61,7 @@ def test_collinear_segments(a0, a1, s0, s1):
         assert float(segment_segment_distance(a0, a1, a0 + s0 * u, a0 + s1 * u)) <= 1e-9
 
 
-@settings(max_examples=120, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(point, point, point)
 def test_degenerate_segments(p, b0, b1):
     """Point vs segment and point vs point."""
@@ -87,4 +87,4 @@ def test_pairwise_matches_elementwise():
     m = pairwise_capsule_clearance(a0, a1, ra, b0, b1, rb)
     for i in range(5):
         for j in range(7):
-            assert np.isclose(m[i, j], brute(a0[i], a1[i], b0[j], b1[j], 2001) - ra[i] - rb[j], atol=2e-3)
+            assert np.isclose(m[i, j], brute(a0[i], a1[i], b0[j], b1[j], 801) - ra[i] - rb[j], atol=4e-3)

@@ -27,8 +27,8 @@ def truth(t: float, speed: float, x0: float = 2.5, x_end: float = 0.35) -> np.nd
     return STANDING + np.array([x, 0.05, 0.0])
 
 
-def run(walk_speed: float, v_shield: float, duration: float = 3.0) -> dict:
-    cfg = ShieldSettings(v_human=v_shield)
+def run(walk_speed: float, v_shield: float, duration: float = 2.5, latency: float = LATENCY, **settings) -> dict:
+    cfg = ShieldSettings(v_human=v_shield, **settings)
     cell = build_cell(cfg)
     robot = SimulatedRobot(cell.path, s0=1.0)
     t0 = time.time() - 100.0
@@ -41,7 +41,7 @@ def run(walk_speed: float, v_shield: float, duration: float = 3.0) -> dict:
             pose = truth(next_cap, walk_speed)
             occ = person_occupancy(0.0, stamp=t0 + next_cap, v_max=v_shield, r_meas=0.02)
             occ = occ.model_copy(update={"centers": occ.centers + (pose - STANDING)[None]})
-            pending.append((next_cap + LATENCY, occ))
+            pending.append((next_cap + latency, occ))
             next_cap += CAM_DT
         while pending and pending[0][0] <= t + 1e-9:
             arr, occ = pending.pop(0)
@@ -70,8 +70,8 @@ def test_walking_person_never_touches_a_moving_robot():
     assert r["contacts"] == 0
 
 
-def test_too_low_speed_bound_is_caught_by_the_check():
-    """Same walk, but the shield believes people move at 0.3 m/s: the sets are too small, and the
-    ground-truth check sees the moving robot touch the person."""
-    r = run(walk_speed=1.6, v_shield=0.3)
+def test_too_small_sets_are_caught_by_the_check():
+    """Same walk, but the shield believes people move at 0.1 m/s and accepts 0.4 s old data: its
+    sets lag the person by ~0.6 m, and the ground-truth check sees the moving robot touch them."""
+    r = run(walk_speed=1.6, v_shield=0.1, latency=0.4, max_data_age_s=0.6)
     assert r["contacts"] > 0

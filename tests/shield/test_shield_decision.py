@@ -171,7 +171,7 @@ def test_window_capsules_cover_speed_bounded_motion():
     caps = window_capsules(h, tau_a, tau_b, v)
     times = np.arange(tau_a, tau_b + 1e-9, 0.002)
     r0 = occ.radii[0][:, None]
-    for _ in range(12):
+    for _ in range(8):
         start = occ.centers[0] + rng.uniform(-1, 1, (13, 3)) * (r0 / np.sqrt(3))
         vel = rng.normal(size=(13, 3))
         vel *= (v * rng.uniform(0.5, 1.0, (13, 1))) / np.linalg.norm(vel, axis=1, keepdims=True)

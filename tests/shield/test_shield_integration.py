@@ -13,6 +13,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from shared import keys
 from shared.codec import decode, encode
@@ -167,22 +168,27 @@ def test_shield_over_the_wire(shield, client_factory, router_endpoint):
         t = rec.wait_state("CONTINUE", t_stop, 2.0)
 
         # bad input on a second key: counted by reason, STOP ("rejected") while it is the news
-        pub_bad = safety_publisher(session, keys.occupancy("h1"))
+        # reliable, blocking publisher: the test must not lose its own bad messages to DROP
+        pub_bad = session.declare_publisher(keys.occupancy("h1"), congestion_control=zenoh.CongestionControl.BLOCK)
         t_bad = time.monotonic()
         for payload in bad_payloads().values():
             pub_bad.put(payload)
+            time.sleep(0.005)
         t_rej = rec.wait_state("STOP", t_bad, 1.0, "rejected")
         hold_end = t_bad + 0.5  # reject_hold_s default
         window = [c for tr, c in rec.since(t_rej) if tr < hold_end - 0.05]
         assert window and all(c.state == "STOP" for c in window), "bad input must never give CONTINUE"
         t = rec.wait_state("CONTINUE", hold_end, 2.0)
 
-        # a NaN message on the live key between good ones: the newest data is missing -> STOP
-        pub_h0 = safety_publisher(session, keys.occupancy("h0"))
+        # a NaN message as the newest on the live key: the newest data is missing -> STOP "rejected"
+        # (checked before the watchdog, so it is the reason even on a slow machine), then resume
+        pub_h0 = session.declare_publisher(keys.occupancy("h0"), congestion_control=zenoh.CongestionControl.BLOCK)
+        feed.pause()
+        t_nan = time.monotonic()
         pub_h0.put(bad_payloads()["nonfinite"].replace(b"h1", b"h0"))
-        rec.wait_state("STOP", t, 1.0, "rejected")
-        t = rec.wait_state("CONTINUE", t, 2.0)
-
+        rec.wait_state("STOP", t_nan, 1.0, "rejected")
+        feed.on.set()
+        t = rec.wait_state("CONTINUE", t_nan, 2.0)
         time.sleep(0.15)  # next status (25 Hz)
         st = rec.status
         assert st is not None and st.link_a.shape[1] == 3 and st.link_r.shape == (st.link_a.shape[0],)

@@ -1,0 +1,129 @@
+"""Cross-view association: which detection in view 1 is the same person as which in view 2.
+
+Two views of one person satisfy the epipolar constraint joint by joint: x2^T F x1 = 0 for undistorted
+pixels, F the fundamental matrix of the calibrated pair (Hartley & Zisserman 2003, Sec. 9.2.2). The
+cost of a candidate pair is the median over confident joints of the symmetric point-to-epipolar-line
+distance, divided by the person's image size (so one gate fits near and far people); the median
+ignores a few displaced joints (occlusion). A left/right swap in one view is caught by also scoring the
+mirrored view-2 skeleton: a pair that passes the gate only when mirrored is kept but flagged.
+
+Two people side by side along the baseline satisfy the epipolar constraint crosswise too (the classic
+ghost): the pairs' triangulated centroids are then compared with the tracks' predicted positions, so
+the pairing that agrees with the tracked people wins. Hungarian assignment
+(scipy.optimize.linear_sum_assignment) on the gated costs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from services.pose2d.detector import Detection2D
+from services.pose2d.triangulation import triangulate_points, undistort
+from shared.joints import MIRROR_PAIRS, NUM_JOINTS
+from shared.messages import CameraModel
+
+INFEASIBLE = 1e6
+MIN_JOINTS = 4  # confident joints in both views needed to score a pair
+_MIRROR = np.arange(NUM_JOINTS)
+for _a, _b in MIRROR_PAIRS:
+    _MIRROR[_a], _MIRROR[_b] = _b, _a
+
+
+@dataclass(frozen=True)
+class ViewPair:
+    """Indices of one person's detection in view 1 and view 2, its epipolar cost, whether it only
+    agrees mirrored (a left/right swap in one view), and the centroid (m) of its triangulation."""
+
+    i1: int
+    i2: int
+    cost: float
+    mirrored: bool
+    centroid: np.ndarray
+
+
+def fundamental_matrix(P1: np.ndarray, P2: np.ndarray) -> np.ndarray:
+    """F with x2^T F x1 = 0 for undistorted pixels: F = [e2]_x P2 P1^+, e2 = P2 C1 (H&Z eq. 9.1)."""
+    _, _, vt = np.linalg.svd(P1)
+    c1 = vt[-1]  # camera-1 centre (homogeneous null vector of P1)
+    e2 = P2 @ c1
+    ex = np.array([[0.0, -e2[2], e2[1]], [e2[2], 0.0, -e2[0]], [-e2[1], e2[0], 0.0]])
+    F = ex @ P2 @ np.linalg.pinv(P1)
+    return F / np.linalg.norm(F)
+
+
+def epipolar_distances(F: np.ndarray, uv1: np.ndarray, uv2: np.ndarray) -> np.ndarray:
+    """Symmetric point-to-epipolar-line distance (px) per joint, [J]: mean of the distance of x2 to
+    F x1 in image 2 and of x1 to F^T x2 in image 1."""
+    x1 = np.concatenate([uv1, np.ones((uv1.shape[0], 1))], axis=1)
+    x2 = np.concatenate([uv2, np.ones((uv2.shape[0], 1))], axis=1)
+    l2 = x1 @ F.T  # lines in image 2
+    l1 = x2 @ F  # lines in image 1
+    r = np.abs(np.sum(x2 * l2, axis=1))
+    return 0.5 * (r / np.maximum(np.hypot(l2[:, 0], l2[:, 1]), 1e-12) + r / np.maximum(np.hypot(l1[:, 0], l1[:, 1]), 1e-12))
+
+
+def _box_size(box: np.ndarray) -> float:
+    return float(np.sqrt(max((box[2] - box[0]) * (box[3] - box[1]), 1.0)))
+
+
+class CrossViewAssociator:
+    """Pairs the people of two calibrated views (see module docstring)."""
+
+    def __init__(self, cam1: CameraModel, cam2: CameraModel, gate: float = 0.15, min_confidence: float = 0.3,
+                 track_weight: float = 0.5, track_scale_m: float = 0.5) -> None:
+        self.cam1, self.cam2 = cam1, cam2
+        self.P1, self.P2 = cam1.projection(), cam2.projection()
+        self.F = fundamental_matrix(self.P1, self.P2)
+        self.gate = gate
+        self.min_confidence = min_confidence
+        self.track_weight = track_weight
+        self.track_scale_m = track_scale_m
+
+    def _score(self, u1: np.ndarray, u2: np.ndarray, d1: Detection2D, d2: Detection2D) -> float:
+        ok = (d1.confidence >= self.min_confidence) & (d2.confidence >= self.min_confidence)
+        if ok.sum() < MIN_JOINTS:
+            return np.inf
+        d = epipolar_distances(self.F, u1[ok], u2[ok])
+        return float(np.median(d)) / (0.5 * (_box_size(d1.box) + _box_size(d2.box)))
+
+    def associate(self, view1: list[Detection2D], view2: list[Detection2D],
+                  predicted: np.ndarray | None = None) -> tuple[list[ViewPair], list[int], list[int]]:
+        """Pairs, then the unpaired indices of view 1 and view 2. ``predicted`` [T, 3]: the tracks'
+        predicted centroids (m), or None / empty before any track exists."""
+        n1, n2 = len(view1), len(view2)
+        if n1 == 0 or n2 == 0:
+            return [], list(range(n1)), list(range(n2))
+        und1 = [undistort(d.keypoints, self.cam1.K, self.cam1.dist) for d in view1]
+        und2 = [undistort(d.keypoints, self.cam2.K, self.cam2.dist) for d in view2]
+        epi = np.full((n1, n2), np.inf)
+        mirrored = np.zeros((n1, n2), bool)
+        cents = np.zeros((n1, n2, 3))
+        for i, (a, da) in enumerate(zip(und1, view1)):
+            for j, (b, db) in enumerate(zip(und2, view2)):
+                c_plain = self._score(a, b, da, db)
+                c_mirror = self._score(a, b[_MIRROR], da, mirrored(db))
+                # mirrored only when it is what makes the pair pass: a real swap, not noise
+                use_mirror = c_plain > self.gate >= c_mirror
+                epi[i, j] = c_mirror if use_mirror else c_plain
+                mirrored[i, j] = use_mirror
+                X = triangulate_points(self.P1, self.P2, a, b[_MIRROR] if use_mirror else b)
+                cents[i, j] = np.median(X, axis=0) if np.isfinite(X).all() else np.nan
+        cost = epi / self.gate
+        if predicted is not None and len(predicted):
+            dist = np.linalg.norm(cents[:, :, None, :] - np.asarray(predicted)[None, None], axis=-1).min(axis=-1)
+            cost = cost + self.track_weight * np.minimum(np.nan_to_num(dist, nan=np.inf) / self.track_scale_m, 1.0)
+        feasible = (epi <= self.gate) & np.isfinite(cents).all(axis=-1)
+        rows, cols = linear_sum_assignment(np.where(feasible, cost, INFEASIBLE))
+        pairs = [ViewPair(int(i), int(j), float(epi[i, j]), bool(mirrored[i, j]), cents[i, j])
+                 for i, j in zip(rows, cols) if feasible[i, j]]
+        used1, used2 = {p.i1 for p in pairs}, {p.i2 for p in pairs}
+        return pairs, [i for i in range(n1) if i not in used1], [j for j in range(n2) if j not in used2]
+
+
+def mirrored(d: Detection2D) -> Detection2D:
+    """The detection with left and right joints exchanged (confidence and covariance follow their joints)."""
+    return Detection2D(cam=d.cam, keypoints=d.keypoints[_MIRROR], cov=d.cov[_MIRROR], confidence=d.confidence[_MIRROR],
+                       box=d.box, score=d.score, source=d.source, ood=d.ood, ood_reason=d.ood_reason,
+                       ood_score=d.ood_score)

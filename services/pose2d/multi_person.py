@@ -1,0 +1,69 @@
+"""Several people: one tick's detections in two views -> one Pose3D per tracked human id.
+
+Order: pair the views' people (association.py: epipolar consistency, with the tracks' predictions
+breaking ghost ambiguities), triangulate each pair (stereo_pose.py), assign the 3D people to tracks
+(tracking.py). A live track nobody was assigned to gets an OOD ``missing_person`` pose under its id
+until it expires, so the motion service keeps growing its ISO set from the last valid pose; a person
+seen in one view only is, for now, such a missing person (one view cannot give 3D).
+"""
+from __future__ import annotations
+
+import logging
+
+from services.pose2d.association import CrossViewAssociator, mirrored
+from services.pose2d.config import Pose2DSettings
+from services.pose2d.detector import Detection2D, StereoInput
+from services.pose2d.stereo_pose import StereoPoseEstimator
+from services.pose2d.tracking import Observation, PersonTracker, centroid
+from shared.messages import Calibration, Pose3D
+from shared.metrics import Counters
+
+UNASSIGNED = "_unassigned"  # placeholder id of a pose before the tracker names it (never published)
+
+
+class MultiPersonEstimator:
+    """Association, triangulation and tracking of every person in a stereo tick."""
+
+    def __init__(self, calibration: Calibration, settings: Pose2DSettings, counters: Counters,
+                 logger: logging.Logger | None = None) -> None:
+        self.s = settings
+        self.counters = counters
+        self.log = logger or logging.getLogger(__name__)
+        self.stereo = StereoPoseEstimator(calibration, settings, counters, self.log)
+        self.cams = self.stereo.cams
+        self.associator = CrossViewAssociator(self.stereo.cam1, self.stereo.cam2, gate=settings.assoc_gate,
+                                              min_confidence=settings.min_confidence)
+        self.tracker = PersonTracker(settings.track_gate_m, settings.track_gate_speed_mps, settings.track_expire_s,
+                                     prefix=settings.track_prefix)
+
+    def estimate(self, tick: StereoInput, dets: dict[str, list[Detection2D]], source: str) -> list[Pose3D]:
+        """Poses of every live track at this tick (sorted by id); a track's first pose is valid."""
+        v1, v2 = dets.get(self.cams[0], []), dets.get(self.cams[1], [])
+        pairs, un1, un2 = self.associator.associate(v1, v2, self.tracker.predicted(tick.stamp))
+        if un1 or un2:
+            self.counters.inc("association.single_view", len(un1) + len(un2))
+        poses: list[Pose3D] = []
+        obs: list[Observation] = []
+        for p in pairs:
+            d2 = mirrored(v2[p.i2]) if p.mirrored else v2[p.i2]
+            extra = ("lr_swap_suspected",) if p.mirrored else ()
+            pose = self.stereo.estimate_pair(tick, v1[p.i1], d2, UNASSIGNED, source, extra)
+            poses.append(pose)
+            obs.append(Observation(centroid(pose.joints) if pose.joints is not None else None, not pose.ood))
+        step = self.tracker.step(tick.stamp, obs)
+        for tid in step.started:
+            self.counters.inc("tracking.started")
+            self.log.info("track %s started at seq=%d", tid, tick.seq)
+        for tid in step.expired:
+            self.counters.inc("tracking.expired")
+            self.log.info("track %s expired at seq=%d (unseen for > %.2f s)", tid, tick.seq, self.s.track_expire_s)
+        out: list[Pose3D] = []
+        for pose, tid in zip(poses, step.ids):
+            if tid is None:  # an OOD person no track explains: never published under an invented id
+                self.counters.inc("tracking.dropped")
+                continue
+            out.append(pose.model_copy(update={"human": tid}))
+        for tid in step.missing:
+            out.append(self.stereo.ood_pose(tick, tid, source, "missing_person", None,
+                                            detail=f"track {tid} not seen in both views"))
+        return sorted(out, key=lambda p: p.human)

@@ -1,0 +1,144 @@
+"""The failsafe cycle: certified clearances, candidate choice, either-model rule, degraded inputs."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from services.shield.braking import PathState
+from services.shield.cell import build_cell
+from services.shield.config import ShieldSettings
+from services.shield.decision import decide_verified
+from services.shield.failsafe import TrackedHuman
+from services.shield.robot import SimulatedRobot
+from services.shield.separation import HumanSet
+from shared.capsules import segment_segment_distance
+from tests.shield.factory import person_occupancy, stream
+
+CFG = ShieldSettings()
+CELL = build_cell(CFG)
+FS = CELL.failsafe
+MOVING = PathState(1.0, 1.0, 0.0)  # full speed on the ready -> pick segment
+
+
+def human(x, age=0.1, v=2.0, **kw):
+    return TrackedHuman(HumanSet.from_occupancy(person_occupancy(x, stamp=time.time(), **kw)), age, v)
+
+
+@pytest.mark.parametrize("x", [0.6, 0.9, 1.2, 1.6, 2.5])
+def test_certified_clearance_agrees_with_exact_distances(x):
+    """Oracle: exact segment distances of every robot-human pair of every interval."""
+    plans = [FS.candidate(MOVING, lv) for lv in (1.0, 0.5, 0.0)]
+    (ra, rb, rr), mask = FS.robot_tubes(plans)
+    tube = FS.human_tube([human(x)], mask.shape[1])
+    ha, hb, hr = tube
+    exact = segment_segment_distance(ra[:, :, :, None], rb[:, :, :, None], ha[None, :, None], hb[None, :, None])
+    exact = (exact - rr[..., None] - hr[None, :, None]).min(axis=(2, 3))
+    for band in (0.0, 0.3):
+        got = FS.clearances((ra, rb, rr), tube, band)
+        m = FS.margin_m
+        assert ((got > m) == (exact > m))[mask].all()
+        assert (got[mask][got[mask] > m] <= exact[mask][got[mask] > m] + 1e-9).all()  # passes are lower bounds
+    # within the band the reported value is exact
+    got = FS.clearances((ra, rb, rr), tube, 10.0)
+    near = mask & (exact > FS.margin_m)
+    assert np.allclose(got[near], exact[near], atol=1e-9)
+
+
+def test_fastest_verified_candidate_wins():
+    far = FS.cycle(MOVING, [human(3.5)])
+    assert far.plan is not None and far.level == 1.0 and far.checked == 1
+    near = FS.cycle(MOVING, [human(0.5)])
+    assert near.plan is None and near.level == 0.0  # nothing verified: keep the last plan
+    # at half speed, distances where speeding up fails but holding or slowing (shorter braking)
+    # passes: the chosen level falls with the distance, through the intermediate levels
+    half = PathState(1.0, 0.5, 0.0)
+    levels = [FS.cycle(half, [human(x)]).level for x in np.arange(2.5, 0.5, -0.02)]
+    assert {1.0, 0.5, 0.25, 0.0} <= set(levels)
+    assert all(a >= b for a, b in zip(levels, levels[1:]))
+
+
+def test_at_rest_needs_no_verification():
+    r = FS.cycle(PathState(1.0, 0.0, 0.0), [human(0.3)], max_level=0.0)
+    assert r.plan is not None and r.plan.end == 0.0
+
+
+def test_either_model_rule():
+    """A person is missed if the robot misses either of their two sets."""
+    small = HumanSet.from_occupancy(person_occupancy(3.5, stamp=time.time()))
+    huge = HumanSet.from_occupancy(person_occupancy(3.5, stamp=time.time(), r_meas=3.0))
+    assert FS.cycle(MOVING, [TrackedHuman(huge, 0.1, 2.0)]).plan is None
+    assert FS.cycle(MOVING, [TrackedHuman(huge, 0.1, 2.0, alt=small)]).level == 1.0
+    assert FS.cycle(MOVING, [TrackedHuman(small, 0.1, 2.0, alt=huge)]).level == 1.0
+
+
+def test_unverified_cycle_keeps_braking_on_the_last_verified_plan():
+    """T5 via the decision: verified at full speed, then the person is suddenly near: no new plan;
+    the robot continues the last one and is at rest by its end without any further command."""
+    robot = SimulatedRobot(CELL.path, s0=1.0)
+    now = time.time()
+    v, res = decide_verified([stream(person_occupancy(3.5, stamp=now - 0.05), t_rx_mono=10.0)], now, 10.0, True,
+                             FS, robot.path_state(), CFG)
+    assert v.state != "STOP" and res.plan is not None
+    robot.execute(res.plan)
+    for _ in range(40):  # 0.4 s: up to full speed (A = 4 /s^2)
+        robot.step(CFG.cycle_s)
+        v, res = decide_verified([stream(person_occupancy(3.5, stamp=now - 0.05), t_rx_mono=10.0)], now, 10.0, True,
+                                 FS, robot.path_state(), CFG)
+        robot.execute(res.plan)
+    assert robot.path_state().sd == pytest.approx(1.0, abs=1e-6)
+    last = robot.plan
+    v, res = decide_verified([stream(person_occupancy(0.4, stamp=now - 0.05), t_rx_mono=10.0)], now, 10.0, True,
+                             FS, robot.path_state(), CFG)
+    assert v.state == "STOP" and res.plan is None and robot.plan is last
+    robot.step(last.end + 0.1)
+    assert robot.path_state().sd == 0.0
+
+
+def test_untrusted_inputs_stop_and_worst_case_policy_never_continues():
+    now = time.time()
+    stale = stream(person_occupancy(3.5, stamp=now - CFG.max_data_age_s - 0.05), t_rx_mono=10.0)
+    v, res = decide_verified([stale], now, 10.0, True, FS, MOVING, CFG)
+    assert v.state == "STOP" and v.reason == "stale" and res is None
+    v, res = decide_verified([], now, 10.0, True, FS, MOVING, CFG)
+    assert v.state == "STOP" and v.reason == "no_data"
+    fresh = stream(person_occupancy(3.5, stamp=now - 0.05), t_rx_mono=10.0)
+    v, _ = decide_verified([fresh], now, 10.0, False, FS, MOVING, CFG)
+    assert v.state == "STOP" and v.reason == "producer_lost"
+    wc = ShieldSettings(degraded_policy="worst_case")
+    # stale but the person was far: the worst-case set from the last pose still allows SLOW, never CONTINUE
+    v, res = decide_verified([stale], now, 10.0, True, FS, MOVING, wc)
+    assert v.state == "SLOW" and res.plan is not None and res.level <= wc.slow_override
+    # ... and once it has grown to the robot, STOP
+    old = stream(person_occupancy(2.0, stamp=now - 1.5), t_rx_mono=10.0)
+    v, _ = decide_verified([old], now, 10.0, True, FS, MOVING, wc)
+    assert v.state == "STOP"
+    # OOD without fallback sets is not a valid pose to grow from: STOP in either policy
+    ood = stream(person_occupancy(3.5, stamp=now - 0.05, ood=True), t_rx_mono=10.0)
+    assert decide_verified([ood], now, 10.0, True, FS, MOVING, wc)[0].state == "STOP"
+    # fallback sets are used but capped at SLOW
+    fb = stream(person_occupancy(3.5, stamp=now - 0.05, ood=True, fallback=True), t_rx_mono=10.0)
+    v, res = decide_verified([fb], now, 10.0, True, FS, MOVING, CFG)
+    assert v.state == "SLOW" and res.level <= CFG.slow_override
+
+
+def test_panda_mode_command_carries_the_verified_plan_to_standstill():
+    from services.shield.service import PandaMode, make_command, make_status
+    from shared.codec import decode, encode
+    from shared.messages import ShieldCommand, ShieldStatus
+    from shared.metrics import CycleTimer
+
+    mode = PandaMode(CFG)
+    now = time.time()
+    for i in range(30):
+        tick = mode.tick([stream(person_occupancy(3.5, stamp=now - 0.05), t_rx_mono=10.0)], now, 10.0, True, CFG.cycle_s)
+    cmd = decode(ShieldCommand, encode(make_command(CFG, 1, now, tick)))
+    assert cmd.state == "CONTINUE" and cmd.speed_override == 1.0
+    assert cmd.plan_q.shape == (cmd.plan_t.shape[0], 7) and (np.diff(cmd.plan_t) > 0).all()
+    assert np.allclose(cmd.plan_q[-1], cmd.plan_q[-2], atol=1e-9)  # ends at rest
+    st = decode(ShieldStatus, encode(make_status(CFG, 1, now, tick, CycleTimer(0.01), {}, ["h0"], 0.8)))
+    assert st.link_a.shape == (7, 3) and st.sp_iso_m > 0.5 and st.min_separation_m > 0
+    near = mode.tick([stream(person_occupancy(0.4, stamp=now - 0.05), t_rx_mono=10.0)], now, 10.0, True, CFG.cycle_s)
+    cmd = decode(ShieldCommand, encode(make_command(CFG, 2, now, near)))
+    assert cmd.state == "STOP" and cmd.speed_override == 0.0 and cmd.plan_t.size > 1  # still braking on it
