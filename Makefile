@@ -7,7 +7,7 @@ DURATION ?=
 export PYTHONPATH := $(CURDIR)
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: run test venv compose-check bench-motion bench-conformal bench-ood bench-pipeline bench-shield bench-latency bench-faults clean
+.PHONY: run test venv compose-check bench-motion bench-conformal bench-ood bench-pipeline bench-shield bench-latency bench-faults bench-pose2d venv-yolo clean
 
 $(STAMP): requirements.txt requirements-dev.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,21 @@ bench-latency: $(STAMP)
 
 bench-faults: $(STAMP)
 	$(PY) -m bench.bench_faults
+
+# Optional YOLO26-pose extra in its own venv (CUDA torch 2.14.1, ~5.5 GB; ~4 min from local wheels).
+YOLO_VENV ?= .venv-yolo
+YOLO_STAMP := $(YOLO_VENV)/.installed
+$(YOLO_STAMP): requirements-yolo.txt
+	test -x $(YOLO_VENV)/bin/python || $(PYTHON) -m venv $(YOLO_VENV)
+	$(YOLO_VENV)/bin/pip install -q -r requirements-yolo.txt
+	$(YOLO_VENV)/bin/pip install -q --no-deps ultralytics==8.4.190
+	touch $(YOLO_STAMP)
+
+venv-yolo: $(YOLO_STAMP)
+
+## make bench-pose2d: YOLO26-pose latency (stock vs sigma), 3D coverage raw vs calibrated, two-person tracking
+bench-pose2d: $(YOLO_STAMP)
+	YOLO_OFFLINE=1 YOLO_CONFIG_DIR=$(CURDIR)/out/ultralytics $(YOLO_VENV)/bin/python -m bench.bench_pose2d
 
 clean:
 	rm -rf out runs .pytest_cache

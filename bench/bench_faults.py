@@ -57,11 +57,11 @@ def spans(dep: Deployment, since: float) -> list[Span]:
     return timeline(dep.select("cmd", since - 1.0), end=time.time())
 
 
-def wait_moving(dep: Deployment, hold_s: float, timeout_s: float) -> bool:
-    """Wait until the executor has been allowed to move for the last ``hold_s``."""
+def wait_moving(dep: Deployment, hold_s: float, timeout_s: float, slack_s: float) -> bool:
+    """Wait until the shield has let the robot move for the last ``hold_s`` (gaps < slack: jitter)."""
     def ok() -> bool:
         now = time.time()
-        sp = spans(dep, now - hold_s - 1.0)
+        sp = timeline(with_slack(dep.select("cmd", now - hold_s - 2.0), slack_s), end=now)
         if not sp or sp[-1].state == "STOP":
             return False
         last_stop_end = max((x.t1 for x in sp if x.state == "STOP"), default=sp[0].t0)
@@ -96,7 +96,7 @@ def inject(dep: Deployment, fault: str, cut_s: float, hang_s: float, return_time
 
 
 def run_fault(dep: Deployment, fault: str, ns: argparse.Namespace) -> dict[str, Any]:
-    if not wait_moving(dep, ns.settle_s, ns.settle_timeout_s):
+    if not wait_moving(dep, ns.settle_s, ns.settle_timeout_s, ns.gap_tolerance_s):
         return {"error": f"executor never allowed to move for {ns.settle_s} s before the fault"}
     info = inject(dep, fault, ns.cut_s, ns.hang_s, ns.return_timeout_s)
     t_f, t_back = info["t_fault"], info["t_back"]
@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                          restart_delay_s=ns.restart_delay_s, probe_streams="cmd,occ,pose,alive")
         try:
             dep.start()
-            if not wait_moving(dep, ns.settle_s, ns.settle_timeout_s):
+            if not wait_moving(dep, ns.settle_s, ns.settle_timeout_s, ns.gap_tolerance_s):
                 raise RuntimeError(f"pipeline never let the robot move; logs in {log_dir}")
             results["_baseline"] = baseline(dep, ns.baseline_s)
             log.info("baseline (no fault): %s", results["_baseline"])

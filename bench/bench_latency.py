@@ -104,14 +104,16 @@ def sizes(evs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     return out
 
 
-def seq_losses(occ: list[dict[str, Any]]) -> dict[str, int]:
-    """Missing seq numbers per person (arrival order; a restart of motion resets seq: counted apart)."""
-    by: dict[str, list[int]] = defaultdict(list)
+def seq_losses(occ: list[dict[str, Any]]) -> dict[str, Any]:
+    """Missing seq numbers per person (arrival order; a restart of motion resets seq: counted apart),
+    with when each gap was seen (s after the first message) and how long it was."""
+    by: dict[str, list[tuple[float, int]]] = defaultdict(list)
     for e in sorted(occ, key=lambda e: e["t"]):
-        by[e["human"]].append(e["seq"])
-    lost, resets, dup = 0, 0, 0
-    for seqs in by.values():
-        for a, b in zip(seqs, seqs[1:]):
+        by[e["human"]].append((e["t"], e["seq"]))
+    t_first = min((e["t"] for e in occ), default=0.0)
+    lost, resets, dup, gaps = 0, 0, 0, []
+    for human, seqs in by.items():
+        for (_, a), (t, b) in zip(seqs, seqs[1:]):
             if b == a + 1:
                 continue
             if b <= a:
@@ -119,7 +121,8 @@ def seq_losses(occ: list[dict[str, Any]]) -> dict[str, int]:
                 dup += b == a
             else:
                 lost += b - a - 1
-    return {"lost": lost, "resets": resets, "duplicates": dup, "received": len(occ)}
+                gaps.append({"human": human, "t_s": round(t - t_first, 3), "missing": b - a - 1})
+    return {"lost": lost, "resets": resets, "duplicates": dup, "received": len(occ), "gaps": gaps[:200]}
 
 
 def window(dep: Deployment, t0: float, t1: float) -> dict[str, list[dict[str, Any]]]:
@@ -132,9 +135,9 @@ def usage(dep: Deployment) -> dict[str, tuple[float, float, float]]:
     return {n: (now, cpu_seconds(dep.procs[n].pid), rss_mb(dep.procs[n].pid)) for n in ("router", *SERVICES)}
 
 
-def start(log_dir: Path, scenario: str, streams: str) -> Deployment:
+def start(log_dir: Path, scenario: str, streams: str, zenoh_config_file: str = "") -> Deployment:
     dep = Deployment(log_dir, port=_free_port(), service_args={"camera": ["--scenario", scenario]},
-                     restart_delay_s=1.0, probe_streams=streams)
+                     restart_delay_s=1.0, probe_streams=streams, zenoh_config_file=zenoh_config_file)
     dep.start()
     if not dep.wait_for(lambda: dep.select("occ"), 90.0, 0.2):
         dep.close()
@@ -142,9 +145,9 @@ def start(log_dir: Path, scenario: str, streams: str) -> Deployment:
     return dep
 
 
-def run_case(people: int, duration: float, warmup: float, log_dir: Path) -> dict[str, Any]:
+def run_case(people: int, duration: float, warmup: float, log_dir: Path, zcfg: str = "") -> dict[str, Any]:
     scenario = CASES[people]
-    dep = start(log_dir / f"people{people}", scenario, "cmd,occ,pose,frame,alive")
+    dep = start(log_dir / f"people{people}", scenario, "cmd,occ,pose,frame,alive", zcfg)
     try:
         time.sleep(warmup)
         t0, u0 = time.time(), usage(dep)
@@ -170,8 +173,8 @@ def run_case(people: int, duration: float, warmup: float, log_dir: Path) -> dict
     return out
 
 
-def run_soak(duration: float, warmup: float, log_dir: Path, sample_s: float = 10.0) -> dict[str, Any]:
-    dep = start(log_dir / "soak", CASES[1], "cmd,occ,pose")
+def run_soak(duration: float, warmup: float, log_dir: Path, zcfg: str = "", sample_s: float = 10.0) -> dict[str, Any]:
+    dep = start(log_dir / "soak", CASES[1], "cmd,occ,pose", zcfg)
     try:
         time.sleep(warmup)
         t0 = time.time()
@@ -207,6 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--people", default="1,2", help="cases to run (people per scenario: 1, 2)")
     p.add_argument("--soak", type=float, default=0.0, help="also soak this long (s), e.g. 600")
     p.add_argument("--soak-only", action="store_true")
+    p.add_argument("--zenoh-config-file", default="", help="JSON5 every process applies first (QoS experiments)")
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--log-dir", type=Path, default=None)
     ns = p.parse_args(argv)
@@ -218,15 +222,17 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"machine": {"cpus": os.cpu_count(), "loadavg_start": os.getloadavg(), "platform": platform.platform()},
             "definitions": __doc__, "log_dir": str(log_dir), "camera_rate_hz": 25.0,
             "four_people": "not run: the camera's scripted scenarios have at most 2 people (two_person)"}
+    meta["zenoh_config_file"] = ns.zenoh_config_file
     if not ns.soak_only:
-        cases = {f"people_{n}": run_case(int(n), ns.duration, ns.warmup, log_dir) for n in ns.people.split(",") if n}
+        cases = {f"people_{n}": run_case(int(n), ns.duration, ns.warmup, log_dir, ns.zenoh_config_file) for n in ns.people.split(",") if n}
         res["cases"] = cases
         first = cases[next(iter(cases))]
         res["end_to_end_ms"] = {"p50": first["end_to_end_ms"]["p50"], "p99": first["end_to_end_ms"]["p99"],
                                 "n": first["end_to_end_ms"]["n"], "people": first["people"]}
         res["_meta"] = meta
     if ns.soak > 0:
-        res["soak"] = run_soak(ns.soak, ns.warmup, log_dir)
+        res["soak"] = run_soak(ns.soak, ns.warmup, log_dir, ns.zenoh_config_file)
+        res["soak"]["zenoh_config_file"] = ns.zenoh_config_file
         res.setdefault("_meta", meta)["soak_log_dir"] = str(log_dir)
     ns.out.parent.mkdir(parents=True, exist_ok=True)
     ns.out.write_text(json.dumps(res, indent=2) + "\n")

@@ -37,7 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
+from services.camera.simulation.scenario import HumanScript, Scenario, stand, walk
 from services.camera.simulation.scene import build_scene
+from services.camera.simulation.scripted import ScriptedMotion
 from services.motion.constant_velocity import ConstantVelocityPredictor
 from services.motion.iso13855 import Iso13855Sets
 from services.motion.occupancy_builder import ArtefactRadii, occupancy_message, predicted_sets
@@ -56,7 +58,14 @@ from shared.joints import NUM_JOINTS
 log = logging.getLogger("bench.shield")
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "shield.json"
-ARTEFACT = ROOT / "models" / "calibration_constant_velocity_maxscore_eps0.001.json"
+# Set types: ISO 13855, and conformal sets of the constant-velocity predictor with a calibration
+# artefact of bench/bench_conformal.py. "conformal" uses the paper's per-cell calibrator at eps 0.01
+# (the paper's Table II row); the joint max-score calibrator at eps 0.001 runs as an extra row.
+SET_TYPES: dict[str, Path | None] = {
+    "conformal": ROOT / "models" / "calibration_constant_velocity_paper_eps0.01.json",
+    "iso": None,
+    "conformal_maxscore_eps0.001": ROOT / "models" / "calibration_constant_velocity_maxscore_eps0.001.json",
+}
 CAM_DT = 0.04  # 25 Hz camera
 K_PRED = 10
 LATENCY_S = 0.08  # capture -> occupancy at the shield (frame, inference, transport; shield.md §2.5)
@@ -67,9 +76,16 @@ MOVING_RAD_S = 1e-4
 FULL_SPEED = 0.99
 
 
+# The camera's sprint_2p5 stops 1.0 m from the base, outside the robot's reach; the check is only
+# shown not to be vacuous by a sprint that ends inside the cell (0.45 m from the base).
+SPRINT_INTO_CELL = Scenario(
+    "sprint_into_cell_2p5", (HumanScript(start_distance=4.0, phases=(stand(1.0), walk(0.45, 2.5), stand(1.0))),),
+    speed_cap_mps=3.0, description="run at 2.5 m/s to 0.45 m from the robot base")
+
+
 @dataclass(frozen=True)
 class ScenarioSpec:
-    scene: str
+    scene: str | Scenario  # camera scenario name, or a Scenario defined here
     duration_s: float
     ood: tuple[float, float] | None = None  # OOD frames in [t0, t1)
     dropout: tuple[float, float] | None = None  # no frames in [t0, t1)
@@ -80,19 +96,19 @@ SCENARIOS: dict[str, ScenarioSpec] = {
     "reach_2.0": ScenarioSpec("reach_2p0", 20.0),
     "ood_burst": ScenarioSpec("approach_reach", 20.0, ood=(2.2, 3.2)),
     "camera_dropout": ScenarioSpec("approach_reach", 20.0, dropout=(2.4, 3.0)),
-    "sprint_2.5": ScenarioSpec("sprint_2p5", 20.0),
+    "sprint_2.5": ScenarioSpec(SPRINT_INTO_CELL, 20.0),
 }
 
 
 class OccupancySource:
     """Simulated camera + motion service for one person: Occupancy per frame, both set types."""
 
-    def __init__(self, sets: str, t0_epoch: float) -> None:
-        self.sets = sets
+    def __init__(self, artefact: Path | None, t0_epoch: float) -> None:
+        self.sets = "iso" if artefact is None else "conformal"
         self.t0 = t0_epoch
         self.iso = Iso13855Sets(V_MAX, K_PRED, CAM_DT)
         self.pred = ConstantVelocityPredictor(k_in=2, k_pred=K_PRED, dt=CAM_DT)
-        self.radii = ArtefactRadii(str(ARTEFACT)) if sets == "conformal" else None
+        self.radii = ArtefactRadii(str(artefact)) if artefact is not None else None
         self.anchor = None
         self.hist: list[np.ndarray] = []
         self.seq = 0
@@ -127,12 +143,14 @@ def truth_clearance(pose: np.ndarray, q: np.ndarray) -> float:
 
 
 def run_episode(name: str, spec: ScenarioSpec, sets: str, seed: int, cfg: ShieldSettings) -> tuple[dict, list, list]:
-    scene = build_scene(spec.scene, seed)
-    motion = scene.humans[0].motion
+    if isinstance(spec.scene, Scenario):
+        motion = ScriptedMotion(spec.scene, 0, seed)
+    else:
+        motion = build_scene(spec.scene, seed).humans[0].motion
     cell = build_cell(cfg)
     robot = SimulatedRobot(cell.path)
     t0_epoch = time.time() - spec.duration_s - 60.0  # sane, past capture stamps
-    src = OccupancySource(sets, t0_epoch)
+    src = OccupancySource(SET_TYPES[sets], t0_epoch)
     pending: list[tuple[float, object]] = []
     latest: Received | None = None
     next_capture = 0.0
@@ -212,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     wall_all, cpu_all = [], []
     for name in names:
         results[name] = {}
-        for sets in ("conformal", "iso"):
+        for sets in SET_TYPES:
             r, wall, cpu = run_episode(name, SCENARIOS[name], sets, args.seed, cfg)
             results[name][sets] = r
             wall_all += wall
@@ -231,7 +249,9 @@ def main(argv: list[str] | None = None) -> int:
     results["full_speed_ratio_conformal_over_iso"] = ratio
     results["setup"] = {
         "v_max_mps": V_MAX, "latency_s": LATENCY_S, "camera_hz": 1 / CAM_DT, "cycle_s": cfg.cycle_s,
-        "interval_s": cfg.interval_s, "conformal_artefact": ARTEFACT.name, "predictor": "constant_velocity(window=2)",
+        "interval_s": cfg.interval_s, "predictor": "constant_velocity(window=2)",
+        "set_types": {k: (v.name if v else "iso13855") for k, v in SET_TYPES.items()},
+        "either_model": cfg.either_model,
         "seed": args.seed, "machine": platform.processor() or platform.machine(), "python": platform.python_version(),
         "commit": git_commit(),
     }

@@ -57,6 +57,7 @@ class Deployment:
     service_args: dict[str, list[str]] = field(default_factory=dict)
     restart_delay_s: float = 1.0
     probe_streams: str = "cmd,occ,alive"
+    zenoh_config_file: str = ""  # JSON5 applied first by every process (router, services, probe)
     python: str = sys.executable
 
     def __post_init__(self) -> None:
@@ -73,7 +74,8 @@ class Deployment:
 
     # ------------------------------------------------------------ processes
     def _env(self) -> dict[str, str]:
-        return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", **self.env)
+        extra = {"HRC_ZENOH_CONFIG_FILE": self.zenoh_config_file} if self.zenoh_config_file else {}
+        return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", **extra, **self.env)
 
     def _spawn(self, p: Proc) -> None:
         out = open(self.log_dir / f"{p.name}.log", "ab")
@@ -111,7 +113,9 @@ class Deployment:
 
     def start(self) -> None:
         py = self.python
-        self.procs["router"] = Proc("router", PLACEMENT["router"], [py, "-m", "shared.router", "--listen", self.endpoint])
+        cfg = ["--config-file", self.zenoh_config_file] if self.zenoh_config_file else []
+        self.procs["router"] = Proc("router", PLACEMENT["router"],
+                                    [py, "-m", "shared.router", "--listen", self.endpoint, *cfg])
         for name in SERVICES:
             self.procs[name] = Proc(name, PLACEMENT[name], [py, "-m", f"services.{name}", "--zenoh-connect",
                                                              self.endpoint, *self.service_args.get(name, [])])

@@ -56,6 +56,11 @@ def build_config(cfg: ZenohConfig) -> zenoh.Config:
         put("connect/exit_on_failure", False)
     put("connect/retry", {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2})
     put("transport/link/tx/lease", cfg.lease_ms)
+    # Safety messages are DROP + REAL_TIME (never throttle the producer). Zenoh's default real-time
+    # queue (2 batches, drop after 1 ms full) lost 0.9 % of occupancy at 25 Hz on a CPU-starved
+    # 2-core machine; 16 batches and 50 ms lost none (bench/bench_latency.py soak, deploy/README.md).
+    put("transport/link/tx/queue/size/real_time", 16)
+    put("transport/link/tx/queue/congestion_control/drop/wait_before_drop", 50_000)
     put("scouting/multicast/enabled", cfg.multicast_scouting)
     put("transport/shared_memory/enabled", cfg.shm)
     if cfg.user:

@@ -116,7 +116,10 @@ class DCTFormer(nn.Module):
             "dct_in", torch.tensor(dct_matrix(cfg.k_in)[: cfg.dct_k], dtype=torch.float32)
         )
         # Backbone.
-        self.embed = nn.Sequential(nn.Linear(j3, d), nn.LayerNorm(d), nn.GELU())
+        # LayerNorm per token discards each frequency band's magnitude; without it the (pre-LN)
+        # residual stream carries the motion amplitude (siMLPe keeps an unnormalised path too).
+        self.embed = (nn.Sequential(nn.Linear(j3, d), nn.LayerNorm(d), nn.GELU()) if cfg.embed_norm
+                      else nn.Sequential(nn.Linear(j3, d)))
         self.pos = nn.Parameter(torch.zeros(cfg.dct_k, d))
         nn.init.normal_(self.pos, std=0.02)
         self.use_velocity = cfg.velocity_feature

@@ -22,6 +22,9 @@ class MotionModelConfig(BaseModel):
     sigma_min_m: float = Field(0.001, gt=0, description="1 mm floor of predicted std")
     offdiag_bound: float = Field(3.0, gt=0, description="|u_ij| bound -> |ρ| <= 0.95")
     velocity_feature: bool = Field(True, description="add last-frame velocity to every token")
+    embed_norm: bool = Field(
+        True, description="LayerNorm+GELU after the pose embedding (False keeps motion magnitude)"
+    )
     canonicalize: bool = Field(
         True, description="translate by last hip centre, rotate yaw (world z-up inputs)"
     )

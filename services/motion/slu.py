@@ -146,13 +146,18 @@ class Factor:
             return self.a.square().sum(-1) * self.b.square().sum(-1)[:, None]
         return torch.einsum("btr,br->bt", self.a.square(), self.b.square().sum(-1))
 
-    def project(self, a_blk: torch.Tensor) -> torch.Tensor:
+    def project(self, a_blk: torch.Tensor, a_cr: torch.Tensor | None = None) -> torch.Tensor:
         """J_blk A_blk [B, t, k'] with A_blk [n, k'] (dense) or [R, C, k'] (factored)."""
         if self.kind == "dense":
             return self.a.reshape(*self.a.shape[:2], -1) @ a_blk.reshape(-1, a_blk.shape[-1])
-        if self.kind == "outer":
-            return self.a @ torch.einsum("bc,rcm->brm", self.b, a_blk)
-        return self.a @ torch.einsum("brc,rcm->brm", self.b, a_blk)
+        r, c, m = a_blk.shape
+        if self.kind == "outer":  # b @ A laid out [C, R m]: one GEMM
+            if a_cr is None:
+                a_cr = a_blk.permute(1, 0, 2).reshape(c, r * m)
+            inner = (self.b @ a_cr).reshape(-1, r, m)
+            return self.a @ inner
+        inner = torch.bmm(self.b.transpose(0, 1), a_blk).transpose(0, 1)  # [B, R, m], batched over rows
+        return self.a @ inner
 
 
 def jacobian(model: ReducedModel, batch: Batch) -> torch.Tensor:
@@ -413,11 +418,13 @@ class SluScorer:
         self._blocks = {n: self.a[o:o + math.prod(sh)].reshape(*sh, -1)
                         for n, sh, o in zip(table.names, table.shapes, table.offsets)}
         self._factored = getattr(model, "factors", None) is not None
+        self._blocks_cr = {n: b.permute(1, 0, 2).reshape(b.shape[1], -1).contiguous()
+                           for n, b in self._blocks.items() if b.dim() == 3}
 
     def score_factors(self, factors: dict[str, Factor]) -> torch.Tensor:
         """The paper's score [B] from J in factored form: sum_o ||J_o||^2 - ||J_o A||^2."""
         total = sum(factors[n].sqnorm() for n in self.table.names)
-        proj = sum(factors[n].project(self._blocks[n]) for n in self.table.names)
+        proj = sum(factors[n].project(self._blocks[n], self._blocks_cr.get(n)) for n in self.table.names)
         return (total - proj.square().sum(-1)).sum(-1)
 
     def score_jacobian(self, jac: torch.Tensor, mode: str = "paper") -> torch.Tensor:

@@ -98,7 +98,7 @@ class CrossViewAssociator:
         und1 = [undistort(d.keypoints, self.cam1.K, self.cam1.dist) for d in view1]
         und2 = [undistort(d.keypoints, self.cam2.K, self.cam2.dist) for d in view2]
         epi = np.full((n1, n2), np.inf)
-        mirrored = np.zeros((n1, n2), bool)
+        is_mirror = np.zeros((n1, n2), bool)
         cents = np.zeros((n1, n2, 3))
         for i, (a, da) in enumerate(zip(und1, view1)):
             for j, (b, db) in enumerate(zip(und2, view2)):
@@ -107,7 +107,7 @@ class CrossViewAssociator:
                 # mirrored only when it is what makes the pair pass: a real swap, not noise
                 use_mirror = c_plain > self.gate >= c_mirror
                 epi[i, j] = c_mirror if use_mirror else c_plain
-                mirrored[i, j] = use_mirror
+                is_mirror[i, j] = use_mirror
                 X = triangulate_points(self.P1, self.P2, a, b[_MIRROR] if use_mirror else b)
                 cents[i, j] = np.median(X, axis=0) if np.isfinite(X).all() else np.nan
         cost = epi / self.gate
@@ -116,7 +116,7 @@ class CrossViewAssociator:
             cost = cost + self.track_weight * np.minimum(np.nan_to_num(dist, nan=np.inf) / self.track_scale_m, 1.0)
         feasible = (epi <= self.gate) & np.isfinite(cents).all(axis=-1)
         rows, cols = linear_sum_assignment(np.where(feasible, cost, INFEASIBLE))
-        pairs = [ViewPair(int(i), int(j), float(epi[i, j]), bool(mirrored[i, j]), cents[i, j])
+        pairs = [ViewPair(int(i), int(j), float(epi[i, j]), bool(is_mirror[i, j]), cents[i, j])
                  for i, j in zip(rows, cols) if feasible[i, j]]
         used1, used2 = {p.i1 for p in pairs}, {p.i2 for p in pairs}
         return pairs, [i for i in range(n1) if i not in used1], [j for j in range(n2) if j not in used2]

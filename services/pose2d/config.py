@@ -16,8 +16,9 @@ class Pose2DSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="HRC_POSE2D_", extra="ignore")
 
-    backend: Literal["sim"] = Field(
-        "sim", description="2D detector: 'sim' = simulated detector on simulator truth (YOLO26: issue 6)")
+    backend: Literal["sim", "yolo"] = Field(
+        "sim", description="2D detector: 'sim' = simulated detector on simulator truth; 'yolo' = YOLO26-pose on "
+        "the camera frames (needs the optional .venv-yolo install, see requirements-yolo.txt)")
     cams: CsvList = Field(default_factory=list,
                           description="the two camera ids to triangulate from; empty: the first two of the calibration")
     # ---- simulated detector (notes §3.5); every output is tagged source='simulated'
@@ -38,10 +39,34 @@ class Pose2DSettings(BaseSettings):
     occlusion_sigma_factor: float = Field(0.5, gt=0, le=1,
                                           description="reported sigma of occluded joints = nominal * this (over-confident)")
     box_margin: float = Field(0.1, ge=0, le=1, description="person box = joint box grown by this fraction per side")
+    # ---- YOLO26-pose backend (images only; notes §2.3)
+    weights: str = Field("", description="YOLO26-pose checkpoint (local path; 'yolo26n-pose.pt' downloads it "
+                         "where internet is reachable)")
+    device: str = Field("auto", description="torch device: 'auto' (CUDA when present), 'cpu', 'cuda:0', ...")
+    imgsz: int = Field(640, ge=32, le=4096, description="letterbox long side (px), multiple of 32")
+    conf: float = Field(0.25, ge=0, le=1, description="person confidence threshold")
+    iou: float = Field(0.7, gt=0, le=1, description="NMS IoU threshold (one-to-many branch)")
+    nms_free: bool = Field(False, description="use the one-to-one (NMS-free) branch instead of one-to-many + NMS")
+    max_det: int = Field(20, ge=1, le=300, description="most people per image")
+    # ---- several people (association across views, tracking across frames)
+    multi_person: bool = Field(True, description="associate and track several people (ids prefix+n); off: "
+                               "the best person per view, published under the simulator's human id")
+    assoc_gate: float = Field(0.15, gt=0, le=2, description="cross-view gate: median epipolar distance / person size")
+    track_gate_m: float = Field(0.5, gt=0, le=5, description="3D gate round a track's predicted centroid (m)")
+    track_gate_speed_mps: float = Field(2.5, ge=0, le=10,
+                                        description="the gate grows by this times the time since last seen (m/s)")
+    track_expire_s: float = Field(1.0, gt=0, le=30,
+                                  description="a track unseen this long is dropped (its id publishes OOD until then)")
+    track_prefix: str = Field("h", pattern=r"^[A-Za-z0-9_\-.]+$", description="prefix of tracked human ids")
+    group_wait_s: float = Field(0.02, ge=0, le=1,
+                                description="sim backend: wait this long for every person's truth of a tick")
     # ---- triangulation
-    cross_view: Literal["calibrate", "fixed"] = Field(
+    cross_view: Literal["calibrate", "fixed", "artefact"] = Field(
         "calibrate", description="'calibrate': scale factors + cross-view correlation from the first "
-        "calibrate_frames non-OOD frames against truth (sim backend); 'fixed': cross_corr_u/v")
+        "calibrate_frames non-OOD frames against truth (sim backend); 'fixed': cross_corr_u/v; 'artefact': "
+        "the JSON at uncertainty_path (python -m tools.pose2d_uncertainty makes it)")
+    uncertainty_path: str = Field("models/pose2d_uncertainty_sim.json",
+                                  description="uncertainty calibration artefact (cross_view='artefact')")
     calibrate_frames: int = Field(100, ge=10, description="frames of the cross-view calibration set")
     cross_corr_u: float = Field(0.0, ge=-0.99, le=0.99, description="cross-view correlation of u (fixed / until calibrated)")
     cross_corr_v: float = Field(0.0, ge=-0.99, le=0.99, description="cross-view correlation of v (fixed / until calibrated)")
@@ -66,6 +91,8 @@ class Pose2DSettings(BaseSettings):
             raise ValueError(f"event_types {bad} unknown; choose from {EVENT_TYPES}")
         if self.ood_rate > 0 and not self.event_types:
             raise ValueError("ood_rate > 0 needs at least one event type")
+        if self.backend == "yolo" and self.cross_view == "calibrate":
+            raise ValueError("cross_view='calibrate' needs simulator truth; with backend='yolo' use 'artefact' or 'fixed'")
         if self.cams and len(self.cams) != 2:
             raise ValueError(f"cams={self.cams}: stereo triangulation takes exactly two cameras")
         return self

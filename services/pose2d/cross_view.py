@@ -60,6 +60,11 @@ def _nearest_correlation(c: np.ndarray) -> np.ndarray:
     return c / np.outer(d, d)
 
 
+def nearest_correlation(c: np.ndarray) -> np.ndarray:
+    """Public name of the PSD projection + unit-diagonal renormalisation (artefact loading uses it)."""
+    return _nearest_correlation(c)
+
+
 def estimate_cross_view(z: np.ndarray, clip: float = DEFAULT_CLIP) -> CrossViewModel:
     """Scale factors and correlation from normalised residuals z [N, 4] = (z_u1, z_v1, z_u2, z_v2).
 

@@ -5,7 +5,7 @@ when both cameras have a frame of the same seq whose stamps agree within ``toler
 unpaired frames are dropped (counted), so a lost frame never delays the next pair."""
 from __future__ import annotations
 
-from shared.messages import Frame
+from shared.messages import Frame, SimTruth
 from shared.metrics import Counters
 
 
@@ -41,3 +41,57 @@ class StereoPairer:
         pair = (frame, mate) if frame.cam == self.cams[0] else (mate, frame)
         self.counters.inc("pairing.pairs")
         return pair
+
+
+class TruthGrouper:
+    """Groups the simulator's per-person truth messages of one tick (same seq) for the sim backend.
+
+    A tick's group is complete when every person seen in the last ``memory`` groups has sent its truth,
+    when a newer seq arrives, or ``wait_s`` after its first message (:meth:`poll`); so a steady scene
+    adds no latency and a person who leaves delays one tick by at most ``wait_s``. A truth for a tick
+    already emitted is late: dropped and counted (``grouping.late``)."""
+
+    def __init__(self, counters: Counters, wait_s: float = 0.02, memory: int = 3) -> None:
+        self.counters = counters
+        self.wait_s = wait_s
+        self.memory = memory
+        self._seq: int | None = None
+        self._group: dict[str, SimTruth] = {}
+        self._t_first = 0.0
+        self._last_emitted = -1
+        self._last_seen: dict[str, int] = {}  # human -> seq of the last group it was in
+
+    def _expected(self) -> set[str]:
+        return {h for h, s in self._last_seen.items() if s >= self._last_emitted - self.memory + 1}
+
+    def _emit(self) -> list[SimTruth]:
+        group = [self._group[h] for h in sorted(self._group)]
+        for h in self._group:
+            self._last_seen[h] = self._seq  # type: ignore[assignment]
+        self._last_emitted = self._seq  # type: ignore[assignment]
+        self._seq, self._group = None, {}
+        return group
+
+    def add(self, truth: SimTruth, now: float) -> list[list[SimTruth]]:
+        """Add one truth; returns the groups completed by it (zero, one or two, oldest first)."""
+        if truth.seq <= self._last_emitted:
+            self.counters.inc("grouping.late")
+            # a new (or returning) person: waited for from the next tick on
+            self._last_seen[truth.human] = max(self._last_seen.get(truth.human, -1), truth.seq)
+            return []
+        out: list[list[SimTruth]] = []
+        if self._seq is not None and truth.seq > self._seq:
+            out.append(self._emit())
+        if self._seq is None:
+            self._seq, self._t_first = truth.seq, now
+        self._group[truth.human] = truth
+        if self._expected() <= set(self._group):
+            out.append(self._emit())
+        return out
+
+    def poll(self, now: float) -> list[SimTruth] | None:
+        """The pending group once ``wait_s`` has passed since its first message, else None."""
+        if self._seq is not None and now - self._t_first >= self.wait_s:
+            self.counters.inc("grouping.timeout")
+            return self._emit()
+        return None

@@ -1,8 +1,10 @@
 """Wiring of the pose2d service: calibration from the queryable, inputs via an Inbox, pose3d out.
 
-Sim backend: subscribes to the simulator truth (``hrc/sim/*/truth``), one tick per truth message, and
-publishes ``hrc/pose/<human>/pose3d`` with the truth's capture stamp and seq. (Image backends will pair
-the two cameras' frames by stamp/seq instead; issue 6.)"""
+Sim backend: subscribes to the simulator truth (``hrc/sim/*/truth``); the per-person messages of one
+tick (same seq) are grouped (pairing.TruthGrouper) into one stereo tick. With ``multi_person`` (default)
+every tracked person gets ``hrc/pose/<track id>/pose3d`` (multi_person.py); without, the best person per
+view is published under the truth's human id. Capture stamp and seq are the truth's.
+Image backends (YOLO) pair the two cameras' frames by seq/stamp (pairing.StereoPairer) instead."""
 from __future__ import annotations
 
 import logging
@@ -12,9 +14,13 @@ import time
 import zenoh
 
 from services.pose2d.config import Pose2DSettings
+from services.pose2d.cross_view import CrossViewModel
 from services.pose2d.detector import Detector2D, StereoInput
+from services.pose2d.multi_person import MultiPersonEstimator
+from services.pose2d.pairing import TruthGrouper
 from services.pose2d.simulated_detector import SimulatedDetector
 from services.pose2d.stereo_pose import StereoPoseEstimator
+from services.pose2d.uncertainty import UncertaintyModel, load_uncertainty
 from shared import keys
 from shared.codec import decode, encode
 from shared.errors import WireError
@@ -62,7 +68,26 @@ def fetch_calibration(session: zenoh.Session, settings: Pose2DSettings, stop: th
 def make_detector(settings: Pose2DSettings, calib: Calibration, log: logging.Logger) -> Detector2D:
     if settings.backend == "sim":
         return SimulatedDetector(settings, calib, log)
+    if settings.backend == "yolo":
+        from services.pose2d.yolo_detector import YoloPoseDetector  # optional extra: torch + ultralytics
+
+        return YoloPoseDetector(settings.weights, device=settings.device, imgsz=settings.imgsz, conf=settings.conf,
+                                iou=settings.iou, nms_free=settings.nms_free, max_det=settings.max_det, logger=log)
     raise ValueError(f"backend {settings.backend!r} not available")
+
+
+def initial_uncertainty(settings: Pose2DSettings, source: str, log: logging.Logger) -> CrossViewModel | UncertaintyModel:
+    """The cross-view model triangulation starts with: the artefact (checked against the backend), or
+    the fixed correlations (also the start of online calibration)."""
+    if settings.cross_view != "artefact":
+        return CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
+    model = load_uncertainty(settings.uncertainty_path)
+    if model.detector_source != source:
+        raise ValueError(f"uncertainty artefact {settings.uncertainty_path} was calibrated for detector "
+                         f"{model.detector_source!r}, the backend is {source!r}: calibrate this detector")
+    log.info("uncertainty artefact %s (%s): sigma scale %s", settings.uncertainty_path, model.description,
+             model.summary())
+    return model
 
 
 class Pose2DNode:
@@ -72,7 +97,9 @@ class Pose2DNode:
                  counters: Counters, log: logging.Logger) -> None:
         self.session, self.s, self.counters, self.log = session, settings, counters, log
         self.detector = make_detector(settings, calib, log)
-        self.estimator = StereoPoseEstimator(calib, settings, counters, log)
+        self.multi = MultiPersonEstimator(calib, settings, counters, log) if settings.multi_person else None
+        self.estimator = self.multi.stereo if self.multi else StereoPoseEstimator(calib, settings, counters, log)
+        self.estimator.model = initial_uncertainty(settings, self.detector.source, log)
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._last_error_log = -1e9
         log.info("triangulating from cameras %s", list(self.estimator.cams))
@@ -83,22 +110,55 @@ class Pose2DNode:
             pub = self._pubs[human] = safety_publisher(self.session, keys.pose3d(human))
         return pub
 
+    def _failed(self, exc: Exception, seq: int) -> None:
+        self.counters.inc("tick_error")
+        now = time.monotonic()
+        if now - self._last_error_log >= ERROR_LOG_EVERY_S:  # a persistent fault must not flood the log
+            self._last_error_log = now
+            self.log.exception("tick seq=%d failed (%d so far): %s", seq, self.counters.get("tick_error"), exc)
+
+    def _publish(self, pose: Pose3D) -> None:
+        self._publisher(pose.human).put(encode(pose))
+        self.counters.inc("published.pose3d")
+        if pose.ood:
+            self.counters.inc("published.pose3d_ood")
+
+    def on_tick(self, tick: StereoInput) -> list[Pose3D]:
+        """Several people: detect, associate, triangulate, track; publish one pose per live track. A
+        failing tick publishes OOD for every live track (they must not go silent-valid)."""
+        single = f"{self.s.track_prefix}0"  # multi_person off: one person, one id
+        try:
+            dets = self.detector.detect(tick)
+            if self.multi is None:
+                poses = [self.estimator.estimate(tick, dets, single, self.detector.source)]
+            else:
+                poses = self.multi.estimate(tick, dets, self.detector.source)
+        except Exception as exc:  # a bug or an input the detector cannot handle: OOD, never a crash
+            self._failed(exc, tick.seq)
+            ids = sorted(self.multi.tracker.tracks) if self.multi is not None else [single]
+            poses = [Pose3D(seq=tick.seq, stamp=tick.stamp, human=h, ood=True, ood_reason="internal_error",
+                            source=self.detector.source) for h in ids]
+        for pose in poses:
+            self._publish(pose)
+        return poses
+
+    def on_truths(self, truths: list[SimTruth]) -> list[Pose3D]:
+        """One simulated tick (every person's truth of one seq)."""
+        if self.multi is None:
+            return [self.on_truth(t) for t in truths]
+        t0 = truths[0]
+        return self.on_tick(StereoInput(stamp=t0.stamp, seq=t0.seq, cams=self.estimator.cams, truths=tuple(truths)))
+
     def on_truth(self, truth: SimTruth) -> Pose3D:
+        """Single-person path: the best person per view, under the truth's human id."""
         tick = StereoInput(stamp=truth.stamp, seq=truth.seq, cams=self.estimator.cams, truth=truth)
         try:
             pose = self.estimator.estimate(tick, self.detector.detect(tick), truth.human, self.detector.source)
         except Exception as exc:  # a bug or an input the detector cannot handle: OOD, never a crash
-            self.counters.inc("tick_error")
-            now = time.monotonic()
-            if now - self._last_error_log >= ERROR_LOG_EVERY_S:  # a persistent fault must not flood the log
-                self._last_error_log = now
-                self.log.exception("tick seq=%d failed (%d so far): %s", truth.seq, self.counters.get("tick_error"), exc)
+            self._failed(exc, truth.seq)
             pose = Pose3D(seq=truth.seq, stamp=truth.stamp, human=truth.human, ood=True,
                           ood_reason="internal_error", source=self.detector.source)
-        self._publisher(truth.human).put(encode(pose))
-        self.counters.inc("published.pose3d")
-        if pose.ood:
-            self.counters.inc("published.pose3d_ood")
+        self._publish(pose)
         return pose
 
     def close(self) -> None:
@@ -112,14 +172,23 @@ def run(ctx: ServiceContext[Pose2DSettings]) -> None:
     if calib is None:
         return
     node = Pose2DNode(ctx.session, s, calib, ctx.counters, log)
+    if s.backend != "sim":
+        from services.pose2d.image_loop import run_images  # image backends: frames paired by seq
+
+        run_images(ctx, node)
+        return
     inbox = Inbox(ctx.session, keys.ALL_SIM_TRUTH, SimTruth, ctx.counters, max_age_s=s.stale_s,
                   queue=INPUT_QUEUE, name="truth", logger=log)
+    grouper = TruthGrouper(ctx.counters, s.group_wait_s)
     last_log = time.monotonic()
     try:
         while not ctx.stop.is_set():
-            rec = inbox.get(timeout=0.1)
-            if rec is not None:
-                node.on_truth(rec.msg)
+            rec = inbox.get(timeout=min(0.1, max(s.group_wait_s, 0.005)))
+            now = time.monotonic()
+            groups = grouper.add(rec.msg, now) if rec is not None else []
+            late = grouper.poll(now)
+            for g in groups + ([late] if late else []):
+                node.on_truths(g)
             if time.monotonic() - last_log >= s.log_every_s:
                 last_log = time.monotonic()
                 log.info("triangulation ms p50/p99 %.3f/%.3f; counters %s", *node.estimator.triangulation_ms(),

@@ -26,7 +26,7 @@ from services.shield.trajectory import NominalPath
 from shared.capsules import segment_segment_distance
 from shared.reachability import interval_covers
 
-EXACT_BAND_M = 0.3  # reported margin: pairs whose broad-phase bound is this close get the exact distance
+REPORT_BAND_M = 0.3  # status margin: exact within this distance of the verification margin
 Tube = tuple[np.ndarray, np.ndarray, np.ndarray]  # a [K, N, 3], b [K, N, 3], r [K, N]
 
 
@@ -44,7 +44,7 @@ class TrackedHuman:
 class CycleResult:
     plan: Plan | None  # the fastest verified candidate; None: keep the last verified plan
     level: float  # its speed level (0 when none verified)
-    clearance_m: float | None  # smallest clearance of the fastest candidate (lower bound beyond the band)
+    clearance_m: float | None  # fastest candidate's margin (exact within REPORT_BAND_M, else a lower bound)
     checked: int  # candidates verified this cycle
 
 
@@ -113,15 +113,17 @@ class Failsafe:
         seg = np.concatenate([c[0] for c in parts], axis=1)  # [k, N, 2, 3]
         return seg[:, :, 0], seg[:, :, 1], np.concatenate([c[1] for c in parts], axis=1)
 
-    def clearances(self, robot: Tube, human: Tube, band_m: float = 0.0) -> np.ndarray:
+    def clearances(self, robot: Tube, human: Tube, report: bool = False) -> np.ndarray:
         """Certified per-interval clearance [C, K] of robot tubes [C, K, L] against a human tube [>=K, N].
 
         A value > margin certifies that every pair of the interval is farther apart than the
         margin; a value <= margin certifies that some pair is not. Per pair: the broad-phase lower
         bound |m_r - m_h| - b_r - b_h (midpoints m, bounding-ball radii b) passes it when above the
         margin; the upper bound |m_r - m_h| - r_r - r_h fails it when at or below; only pairs in
-        between (and, for reporting, pairs within ``band_m`` above the margin) get the exact segment
-        distance. An interval with a certified failing pair takes that pair's upper bound."""
+        between get the exact segment distance. ``report``: also every pair whose lower bound is
+        below both the candidate's smallest upper bound and margin + ``REPORT_BAND_M`` (branch and
+        bound), so a passing candidate reports its exact minimum when that is within the band, a
+        lower bound beyond it. A failing interval reports its failing pairs' smallest upper bound."""
         k = robot[2].shape[1]
         ha, hb, hr = (x[None, :k] for x in human)  # [1, K, N, ...]
         ra, rb, rr = robot
@@ -134,8 +136,11 @@ class Failsafe:
         fail = ub <= self.margin_m
         interval_fail = fail.any(axis=(2, 3))  # [C, K]
         c = lb.copy()
-        todo = (lb <= self.margin_m + band_m) & ~fail & ~interval_fail[:, :, None, None]
-        idx = np.nonzero(todo)
+        need = lb <= self.margin_m
+        if report:
+            cut = np.minimum(ub.min(axis=(1, 2, 3)), self.margin_m + REPORT_BAND_M)
+            need |= lb <= cut[:, None, None, None]
+        idx = np.nonzero(need & ~fail & ~interval_fail[:, :, None, None])
         if idx[0].size:
             ci, ki, li, ni = idx
             d = segment_segment_distance(ra[ci, ki, li], rb[ci, ki, li], ha[0, ki, ni], hb[0, ki, ni])
@@ -157,14 +162,14 @@ class Failsafe:
             groups.append((main, alt) if main is not None else (alt, None))  # type: ignore[arg-type]
         return groups
 
-    def _verify(self, plans: list[Plan], groups: list[tuple[Tube, Tube | None]], band_m: float) -> tuple[np.ndarray, np.ndarray]:
+    def _verify(self, plans: list[Plan], groups: list[tuple[Tube, Tube | None]], report: bool) -> tuple[np.ndarray, np.ndarray]:
         """(passed [C], smallest certified clearance [C]) of moving plans, in one batch."""
         robot, mask = self.robot_tubes(plans)
         worst = np.full(mask.shape, np.inf)
         for main, alt in groups:
-            c = self.clearances(robot, main, band_m)
+            c = self.clearances(robot, main, report)
             if alt is not None:
-                c = np.maximum(c, self.clearances(robot, alt, band_m))
+                c = np.maximum(c, self.clearances(robot, alt, report))
             worst = np.minimum(worst, c)
         worst = np.where(mask, worst, np.inf)
         return (worst > self.margin_m).all(axis=1), worst.min(axis=1)
@@ -173,8 +178,7 @@ class Failsafe:
         """Fastest verified candidate with level <= max_level (or none).
 
         The fastest candidate is verified alone first (usually enough when people are far), with
-        exact distances within ``EXACT_BAND_M`` for the reported margin; the slower ones in one
-        batch only if it fails. A person with a second model (``alt``) is missed if the robot
+        its exact margin for the status; the slower ones in one batch only if it fails. A person with a second model (``alt``) is missed if the robot
         misses *either* model in an interval (SaRA's rule for several human models): the person is
         inside both sets unless one of them fails, so a miss fails only with P(outside A) +
         P(outside B)."""
@@ -186,12 +190,12 @@ class Failsafe:
         groups = self._groups(humans, k_max)
         if groups is None:
             return CycleResult(None, 0.0, None, 0)
-        first = self._verify(moving[:1], groups, EXACT_BAND_M)
+        first = self._verify(moving[:1], groups, True)
         clearance = float(first[1][0]) if np.isfinite(first[1][0]) else None
         if first[0][0]:
             return CycleResult(moving[0], moving[0].target, clearance, 1)
         if len(moving) > 1:
-            rest = self._verify(moving[1:], groups, 0.0)
+            rest = self._verify(moving[1:], groups, False)
             for i in np.nonzero(rest[0])[0][:1]:
                 return CycleResult(moving[1 + i], moving[1 + i].target, clearance, len(moving))
         at_rest = [p for p in plans if p.end <= 0.0]

@@ -178,6 +178,7 @@ def test_router_config_loads_in_python_zenoh() -> None:
     acl = json.loads(conf.get_json("access_control"))
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 1000
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/real_time")) == 16
 
 
 def _compose_json() -> dict:

@@ -25,6 +25,7 @@ SHIELD = ShieldSettings()
 STOP_BOUND_S = SHIELD.watchdog_s + SHIELD.cycle_s + 0.04 + 0.03
 RECOVER_BOUND_S = 2.0
 HOLD_S = 0.5
+GAP_TOLERANCE_S = 0.07  # command gaps up to validity + this are scheduling jitter, not a stop
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +53,7 @@ def _netns() -> list[str]:
 def _moving_for(d: Deployment, hold_s: float, timeout_s: float) -> None:
     def ok() -> bool:
         now = time.time()
-        sp = timeline(d.select("cmd", now - hold_s - 1.0), end=now)
+        sp = timeline(with_slack(d.select("cmd", now - hold_s - 1.0), GAP_TOLERANCE_S), end=now)
         if not sp or sp[-1].state == "STOP":
             return False
         return now - max((x.t1 for x in sp if x.state == "STOP"), default=sp[0].t0) >= hold_s
@@ -72,7 +73,7 @@ def _check(d: Deployment, t_fault: float, t_back: float, what: str, by_expiry: b
         cmd = d.wait_for(lambda: d.select("cmd", t_fault, lambda c: c["state"] == "STOP")[:1], 3.0)
         t_stop, why = (cmd[0]["t"], cmd[0]["reason"]) if cmd else (None, "")
     assert t_stop is not None, f"{what}: no STOP; logs {d.log_dir}"
-    t_rec = d.wait_for(lambda: first_moving(timeline(with_slack(d.select("cmd", t_back - 1.0), 0.07), time.time()),
+    t_rec = d.wait_for(lambda: first_moving(timeline(with_slack(d.select("cmd", t_back - 1.0), GAP_TOLERANCE_S), time.time()),
                                             t_back, HOLD_S), RECOVER_BOUND_S + HOLD_S + 1.0)
     assert t_rec is not None, f"{what}: no recovery within {RECOVER_BOUND_S + 1.0} s of {t_back:.3f}; logs {d.log_dir}"
     to_stop, to_rec = t_stop - t_fault, max(t_rec - t_back, 0.0)

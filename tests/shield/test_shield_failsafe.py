@@ -5,6 +5,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from services.shield.braking import PathState
 from services.shield.cell import build_cell
@@ -35,15 +37,20 @@ def test_certified_clearance_agrees_with_exact_distances(x):
     ha, hb, hr = tube
     exact = segment_segment_distance(ra[:, :, :, None], rb[:, :, :, None], ha[None, :, None], hb[None, :, None])
     exact = (exact - rr[..., None] - hr[None, :, None]).min(axis=(2, 3))
-    for band in (0.0, 0.3):
-        got = FS.clearances((ra, rb, rr), tube, band)
-        m = FS.margin_m
+    m = FS.margin_m
+    for report in (False, True):
+        got = FS.clearances((ra, rb, rr), tube, report)
         assert ((got > m) == (exact > m))[mask].all()
         assert (got[mask][got[mask] > m] <= exact[mask][got[mask] > m] + 1e-9).all()  # passes are lower bounds
-    # within the band the reported value is exact
-    got = FS.clearances((ra, rb, rr), tube, 10.0)
-    near = mask & (exact > FS.margin_m)
-    assert np.allclose(got[near], exact[near], atol=1e-9)
+    # report: a passing candidate gives its exact minimum when within the report band
+    from services.shield.failsafe import REPORT_BAND_M
+    got = FS.clearances((ra, rb, rr), tube, True)
+    for c in range(len(plans)):
+        e = exact[c][mask[c]]
+        if (e > m).all():  # passing: a lower bound, exact within the band
+            assert got[c][mask[c]].min() <= e.min() + 1e-9
+        if (e > m).all() and e.min() <= m + REPORT_BAND_M:
+            assert got[c][mask[c]].min() == pytest.approx(exact[c][mask[c]].min(), abs=1e-9)
 
 
 def test_fastest_verified_candidate_wins():
@@ -142,3 +149,17 @@ def test_panda_mode_command_carries_the_verified_plan_to_standstill():
     near = mode.tick([stream(person_occupancy(0.4, stamp=now - 0.05), t_rx_mono=10.0)], now, 10.0, True, CFG.cycle_s)
     cmd = decode(ShieldCommand, encode(make_command(CFG, 2, now, near)))
     assert cmd.state == "STOP" and cmd.speed_override == 0.0 and cmd.plan_t.size > 1  # still braking on it
+
+
+@settings(max_examples=40, deadline=None)
+@given(x=st.floats(0.0, 30.0), extra_age=st.floats(1e-3, 5.0), policy=st.sampled_from(["stop", "worst_case"]),
+       ood=st.booleans(), fallback=st.booleans(), silent=st.booleans())
+def test_stale_or_silent_never_continue_in_panda_mode(x, extra_age, policy, ood, fallback, silent):
+    cfg = ShieldSettings(degraded_policy=policy)
+    now = time.time()
+    if silent:  # fresh stamp, but nothing arrived for longer than the watchdog
+        s = stream(person_occupancy(x, stamp=now - 0.05, ood=ood, fallback=fallback), t_rx_mono=10.0 - cfg.watchdog_s - extra_age)
+    else:
+        s = stream(person_occupancy(x, stamp=now - cfg.max_data_age_s - extra_age, ood=ood, fallback=fallback), t_rx_mono=10.0)
+    v, _ = decide_verified([s], now, 10.0, True, FS, MOVING, cfg)
+    assert v.state != "CONTINUE"

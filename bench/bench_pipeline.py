@@ -1,0 +1,235 @@
+"""bench-pipeline: the paper's Table III (Algorithm 1 under OOD) + motion-service latency.
+
+Algorithm 1 (services.motion.pipeline.Algorithm1, with SLU_mot and its calibrated tau_mot) runs over
+S5 (deployment protocol: world frame, z up, 13 joints, 25 fps) replayed in the simulated cell:
+virtual two-camera rig (services.camera.rig), SIMULATED 2D detector with its seeded OOD events at
+the calibrated rate eps_OOD = 5 % (services.pose2d.simulated_detector), uncertainty-aware
+triangulation (services.pose2d.stereo_pose). The pose stream is computed once and replayed for
+N_req in {3, 10, 50}. Metrics per N_req over the ticks with a full pose buffer:
+H invalid = last N_req validity flags not all 1; motion valid = new prediction accepted (ID and the
+N_req flags); MPJPE (mm) of accepted predictions against the true future of all 13 joints, K_P steps.
+Latency: the motion service's per-tick path in process (decode pose3d -> validity -> Algorithm 1
+with SLU_mot -> ISO occupancy + prediction messages -> encode), one thread, transport excluded.
+``python -m bench.bench_pipeline [--frames-per-seq 300]``: S5 is subsampled (first frames of each
+sequence, phase 0) to stay within a few minutes; the printout says how much.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.camera.rig import calibration, sim_rig
+from services.camera.simulation.replay import ReplayMotion
+from services.motion.config import MotionSettings
+from services.motion.iso13855 import Iso13855Sets
+from services.motion.learned_predictor import DEFAULT_MODEL_PATH, LearnedPredictor, load_model
+from services.motion.occupancy_builder import occupancy_message
+from services.motion.pipeline import Algorithm1
+from services.motion.service import pose_is_valid
+from services.motion.ood_threshold import calibrate_threshold
+from services.motion.slu_motion import DEFAULT_BASIS_PATH, EPS_OOD, build_slu_scorer
+from services.motion.windows import load_sequences
+from services.pose2d.config import Pose2DSettings
+from services.pose2d.detector import StereoInput
+from services.pose2d.simulated_detector import SimulatedDetector
+from services.pose2d.stereo_pose import StereoPoseEstimator
+from shared.codec import decode, encode
+from shared.joints import NUM_JOINTS
+from shared.messages import MotionPrediction, Pose3D, SimTruth
+from shared.metrics import Counters
+
+RESULTS = Path(__file__).resolve().parent / "results" / "pipeline.json"
+PAPER = {3: (9.45, 85.48, 53.56), 10: (11.72, 82.10, 53.13), 50: (14.75, 75.29, 52.22)}
+CAMS = ["cam0", "cam1"]
+T0 = 1.7e9  # capture stamps (UNIX s) of the replay (past, so the wire check accepts them)
+
+
+def pose_stream(frames: np.ndarray, seq_id: int, detector: SimulatedDetector, est: StereoPoseEstimator,
+                rig: list, start_seq: int) -> list[bytes]:
+    """Encoded Pose3D messages of one placed sequence [T, 13, 3] through the simulated 2D stage."""
+    out = []
+    for k, joints in enumerate(frames):
+        proj = [c.project(joints) for c in rig]
+        stamp = T0 + seq_id * 1e4 + 0.04 * k
+        truth = SimTruth(seq=start_seq + k, stamp=stamp, human="h0", scenario="h36m_s5", joints=joints, cams=CAMS,
+                         joints2d=np.stack([p[0] for p in proj]), in_view=np.stack([p[2] for p in proj]),
+                         depth=np.stack([p[1] for p in proj]))
+        tick = StereoInput(stamp=stamp, seq=start_seq + k, cams=tuple(CAMS), truth=truth)
+        out.append(encode(est.estimate(tick, detector.detect(tick), "h0", "simulated")))
+    return out
+
+
+def chain_tau(seqs: list[tuple[np.ndarray, list[bytes]]], slu, settings: MotionSettings, stride: int):
+    """tau_mot as the conformal (1 - eps_OOD) quantile of SLU_mot on held-out S11 windows through the same
+    simulated chain (every ``stride``-th window whose K_I poses are all valid): the ID set the live
+    motion service is exchangeable with (the shipped tau was calibrated on the training's simulated inputs)."""
+    k_in = slu.core.cfg.k_in
+    poses, covs = [], []
+    for _, msgs in seqs:
+        dec = [decode(Pose3D, m) for m in msgs]
+        ok = np.array([pose_is_valid(m, settings.max_joint_var_m2) for m in dec])
+        for end in range(k_in, len(dec) + 1, stride):
+            if ok[end - k_in:end].all():
+                poses.append(np.stack([m.joints for m in dec[end - k_in:end]]))
+                covs.append(np.stack([m.covs for m in dec[end - k_in:end]]))
+    p = torch.as_tensor(np.stack(poses), dtype=torch.float32)
+    c = torch.as_tensor(np.stack(covs), dtype=torch.float32)
+    scores = slu.scorer.score(p, c, torch.ones(p.shape[:2]))
+    return calibrate_threshold(scores, EPS_OOD, scorer_id=slu.tau.scorer_id if slu.tau else "slu_mot",
+                               calibration=f"S11 through the simulated 2D stage + triangulation, {len(scores)} "
+                                           f"all-valid windows (stride {stride})")
+
+
+def run_nreq(n_req: int, seqs: list[tuple[np.ndarray, list[bytes]]], predictor: LearnedPredictor, slu, tau: float,
+             settings: MotionSettings, timing: bool) -> dict[str, object]:
+    k_pred = predictor.k_pred
+    iso = Iso13855Sets(settings.v_max, k_pred, settings.dt, chi2_level=settings.meas_chi2_level,
+                       r_min=settings.meas_radius_min_m, max_anchor_age_s=settings.max_anchor_age_s)
+    ticks = h_invalid = accepted = pose_invalid = slu_ood = 0
+    errs: list[float] = []
+    lat: list[float] = []
+    lat_pred: list[float] = []
+    for frames, msgs in seqs:
+        alg = Algorithm1(predictor, n_req, slu=slu, tau_mot=tau)
+        anchor = None
+        for k, raw in enumerate(msgs):
+            t0 = time.perf_counter()
+            msg = decode(Pose3D, raw)
+            valid = pose_is_valid(msg, settings.max_joint_var_m2)
+            if valid:
+                anchor = iso.anchor(msg.joints, msg.covs, msg.stamp)
+            res = alg.step(msg.joints, msg.covs, valid)
+            sets = iso.sets(msg.stamp, anchor, NUM_JOINTS)
+            occ = encode(occupancy_message("h0", k, msg.stamp, sets, mode="iso13855", v_max=settings.v_max,
+                                           model_id="iso13855", ood=not (res.pose_valid and not res.motion_ood)))
+            vs = res.valid
+            pred = encode(MotionPrediction(
+                seq=k, stamp=msg.stamp, human="h0", dt=settings.dt,
+                means=np.where(vs[:, None, None], res.means, 0.0), covs=np.where(vs[:, None, None, None], res.covs, 0.0),
+                valid=vs, accepted=res.accepted, pose_valid=res.pose_valid, motion_ood=res.motion_ood,
+                ood_score=res.score if res.score is not None and math.isfinite(res.score) else None,
+                predictor=predictor.name))
+            if timing:
+                lat.append(1e3 * (time.perf_counter() - t0))
+                if res.predicted:
+                    lat_pred.append(lat[-1])
+            del occ, pred
+            pose_invalid += not valid
+            if not res.predicted:
+                continue
+            ticks += 1
+            h_invalid += not bool(alg.v[-n_req:].all())
+            slu_ood += res.motion_ood
+            if res.accepted and k + k_pred < len(frames):
+                accepted += 1
+                errs.append(float(np.linalg.norm(res.means - frames[k + 1:k + 1 + k_pred], axis=-1).mean() * 1e3))
+            elif res.accepted:
+                accepted += 1
+    out: dict[str, object] = {
+        "h_invalid_pct": 100.0 * h_invalid / ticks, "motion_valid_pct": 100.0 * accepted / ticks,
+        "mpjpe_mm": float(np.mean(errs)) if errs else float("nan"), "ticks": ticks,
+        "pose_invalid_pct": 100.0 * pose_invalid / sum(len(m) for _, m in seqs),
+        "slu_mot_ood_pct": 100.0 * slu_ood / ticks,
+        "paper": dict(zip(("h_invalid_pct", "motion_valid_pct", "mpjpe_mm"), PAPER[n_req])),
+    }
+    if timing:
+        out["latency_ms"] = lat
+        out["latency_predicting_ms"] = lat_pred
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", type=Path, default=Path(os.environ.get("HRC_MOTION_MODEL") or DEFAULT_MODEL_PATH))
+    ap.add_argument("--basis", type=Path, default=DEFAULT_BASIS_PATH)
+    ap.add_argument("--frames-per-seq", type=int, default=300, help="first frames of each S5 sequence (0 = all)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(1)
+    t_start = time.perf_counter()
+    slu = build_slu_scorer(args.model, args.basis)
+    if slu.tau is None:
+        raise SystemExit(f"no calibrated tau next to {args.basis}: run python -m services.motion.slu_motion calibrate")
+    tau = slu.tau.tau
+    predictor = LearnedPredictor(load_model(args.model), name=f"dct_former:{args.model.stem}")
+    settings = MotionSettings()
+    rig = sim_rig(CAMS)
+    calib = calibration(rig, stamp=T0)
+    p2 = Pose2DSettings(seed=args.seed)
+    detector = SimulatedDetector(p2, calib)
+    est = StereoPoseEstimator(calib, p2, Counters())
+
+    def streams(subject: str, offset: int) -> tuple[list[tuple[np.ndarray, list[bytes]]], int, int, int]:
+        out: list[tuple[np.ndarray, list[bytes]]] = []
+        total = used = 0
+        objs = [s for s in load_sequences((subject,), "deployment") if s.phase == 0]
+        for i, s in enumerate(objs):
+            total += len(s.positions)
+            frames = ReplayMotion(s.positions, 25.0).frames  # placed in the cell (root path centred at x=2 m)
+            if args.frames_per_seq:
+                frames = frames[: args.frames_per_seq]
+            used += len(frames)
+            out.append((frames, pose_stream(frames, offset + i, detector, est, rig, offset * 10**5 + used)))
+        return out, total, used, len(objs)
+
+    cal_seqs, _, cal_used, _ = streams("S11", 100)
+    thr = chain_tau(cal_seqs, slu, settings, stride=5)
+    tau = thr.tau
+    seqs, total, used, n_seq = streams("S5", 0)
+    t_stream = time.perf_counter() - t_start
+
+    res: dict[str, object] = {}
+    for n_req in (3, 10, 50):
+        res[f"nreq_{n_req}"] = run_nreq(n_req, seqs, predictor, slu, tau, settings, timing=n_req == 3)
+    shipped = run_nreq(3, seqs, predictor, slu, slu.tau.tau, settings, timing=False)
+    lat = np.asarray(res["nreq_3"].pop("latency_ms"))  # type: ignore[union-attr]
+    pred_lat = np.asarray(res["nreq_3"].pop("latency_predicting_ms"))  # type: ignore[union-attr]
+    res["motion_service_latency_ms"] = {"p50": float(np.percentile(pred_lat, 50)),
+                                        "p99": float(np.percentile(pred_lat, 99)), "max": float(pred_lat.max()),
+                                        "ticks": int(pred_lat.size), "scope": "ticks with a full buffer (f_mot + SLU ran)",
+                                        "all_ticks_p50": float(np.percentile(lat, 50)),
+                                        "all_ticks_p99": float(np.percentile(lat, 99)),
+                                        "what": "in-process per-tick path: decode pose3d -> Algorithm 1 (f_mot + "
+                                                "SLU_mot) -> ISO occupancy + prediction encode; one thread"}
+    res["setup"] = {
+        "test": f"S5 deployment protocol, phase 0, first {args.frames_per_seq or 'all'} frames of each of "
+                f"{n_seq} sequences: {used} of {total} phase-0 frames",
+        "pose2d": "SIMULATED detector (seeded OOD events, ood_rate 0.05) + stereo triangulation, sim_rig(cam0, cam1)",
+        "tau_mot": tau, "tau_mot_calibration": thr.calibration, "tau_mot_cal_windows_exceedance": thr.empirical_exceedance,
+        "tau_shipped": slu.tau.tau, "tau_shipped_calibration": slu.tau.calibration,
+        "nreq_3_with_shipped_tau": {k: shipped[k] for k in ("h_invalid_pct", "motion_valid_pct", "mpjpe_mm",
+                                                           "slu_mot_ood_pct")},
+        "s11_calibration_frames": cal_used, "eps_ood": EPS_OOD, "model": str(args.model),
+        "seconds": round(time.perf_counter() - t_start, 1), "pose_stream_seconds": round(t_stream, 1),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=2) + "\n")
+    print(f"bench-pipeline (Table III) on {res['setup']['test']}")  # type: ignore[index]
+    print(f"{'N_req':>5s} | {'H invalid %':>11s} {'motion valid %':>14s} {'MPJPE mm':>9s} | paper: "
+          f"{'H inv':>6s} {'valid':>6s} {'MPJPE':>6s} | SLU OOD %  pose OOD %")
+    for n_req in (3, 10, 50):
+        r = res[f"nreq_{n_req}"]
+        pp = PAPER[n_req]
+        print(f"{n_req:5d} | {r['h_invalid_pct']:11.2f} {r['motion_valid_pct']:14.2f} {r['mpjpe_mm']:9.2f} | "  # type: ignore[index]
+              f"       {pp[0]:6.2f} {pp[1]:6.2f} {pp[2]:6.2f} | {r['slu_mot_ood_pct']:9.2f}  {r['pose_invalid_pct']:9.2f}")  # type: ignore[index]
+    print(f"tau_mot {tau:.4g} calibrated on {thr.calibration}; with the shipped tau {slu.tau.tau:.4g} "
+          f"({slu.tau.calibration}) N_req=3 gives motion valid {shipped['motion_valid_pct']:.2f} %, "
+          f"SLU OOD {shipped['slu_mot_ood_pct']:.2f} %")
+    lm = res["motion_service_latency_ms"]
+    print(f"motion service latency pose3d-in -> occupancy-out: p50 {lm['p50']:.2f} ms, p99 {lm['p99']:.2f} ms "  # type: ignore[index]
+          f"(targets 10 / 25 ms; {lm['ticks']} ticks)")  # type: ignore[index]
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

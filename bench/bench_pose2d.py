@@ -1,0 +1,209 @@
+"""pose2d benchmark: ``make bench-pose2d`` (``.venv-yolo/bin/python -m bench.bench_pose2d``).
+
+1. CPU latency per frame of ultralytics' stock fused ``predict()`` and of our sigma path
+   (services/pose2d/yolo_detector.py: letterbox, fused model keeping the sigma conv, NMS, mapping to
+   13 joints with covariance), same weights, same image, interleaved in one run. Without ``--weights``
+   the weights are random (built from the bundled yolo26n-pose.yaml, offline): latency only.
+2. 3D chi-square 95 % coverage on held-out SIMULATED noisy projections (scenario seeds not used for the
+   artefact): raw detector sigma vs the shipped artefact models/pose2d_uncertainty_sim.json.
+3. Tracking on the two_person scenario (simulated detector): id switches, ids created, matched frames.
+
+Writes bench/results/pose2d.json (latency_ms.stock_p50, latency_ms.sigma_p50, coverage3d_95.raw,
+coverage3d_95.calibrated, tracking.id_switches, ...). Sections 2 and 3 need no torch.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.camera.rig import calibration, sim_rig
+from services.camera.simulation.scene import build_scene
+from services.camera.simulation.truth import sim_truth
+from services.pose2d.config import Pose2DSettings
+from services.pose2d.detector import StereoInput
+from services.pose2d.multi_person import MultiPersonEstimator
+from services.pose2d.simulated_detector import SimulatedDetector
+from services.pose2d.uncertainty import UncertaintyModel, coverage, load_uncertainty
+from shared.metrics import Counters
+from tools.pose2d_uncertainty import simulate_samples
+
+log = logging.getLogger("bench_pose2d")
+REPO = Path(__file__).resolve().parents[1]
+ARTEFACT = REPO / "models" / "pose2d_uncertainty_sim.json"
+DT = 0.04
+
+
+def _bench_image(w: int = 640, h: int = 480) -> np.ndarray:
+    """A fixed textured test image (the model's weights are random unless --weights: content is moot)."""
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:h, 0:w]
+    img = np.stack([(x * 0.7) % 255, (y * 1.1) % 255, ((x + y) * 0.5) % 255], axis=-1) + rng.normal(0, 15, (h, w, 3))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def bench_latency(weights: str, frames: int, imgsz: int, nms_free: bool) -> dict[str, Any]:
+    import torch
+    from ultralytics import YOLO
+    from ultralytics.nn.tasks import PoseModel
+
+    from services.pose2d.yolo_detector import YoloPoseDetector
+
+    tmp = None
+    if not weights:  # random weights, saved as a checkpoint so both paths load the very same file
+        torch.manual_seed(0)
+        tmp = tempfile.NamedTemporaryFile(suffix=".pt", delete=False)
+        torch.save({"model": PoseModel("yolo26n-pose.yaml", nc=1, verbose=False), "train_args": {}}, tmp.name)
+        weights = tmp.name
+    img = _bench_image()
+    stock = YOLO(weights, task="pose")
+    ours = YoloPoseDetector(weights, device="cpu", imgsz=imgsz, nms_free=nms_free)
+    # our own pipeline on the stock fused head (sigma deleted by Pose26.fuse): isolates sigma's cost
+    from ultralytics.nn.tasks import load_checkpoint
+    from ultralytics.utils.nms import non_max_suppression
+
+    plain, _ = load_checkpoint(weights, device="cpu", fuse=False)
+    plain.end2end = nms_free
+    plain = plain.float().eval().fuse(verbose=False)
+
+    def plain_frame() -> int:
+        x, _ = ours.preprocess(img)
+        with torch.inference_mode():
+            y = plain(x)
+            y = y[0] if isinstance(y, (tuple, list)) else y
+            return len(non_max_suppression(y, 0.25, 0.7, nc=1, max_det=20, end2end=nms_free)[0])
+
+    kw = dict(imgsz=imgsz, device="cpu", verbose=False, conf=0.25, iou=0.7, max_det=20)
+    if nms_free:
+        kw["nms"] = False
+    for _ in range(3):  # warm-up (first calls allocate, stock predict sets up its predictor)
+        stock.predict(img, **kw)
+        ours.detect_image("cam0", img)
+        plain_frame()
+    t_stock, t_ours, t_plain, n_stock, n_ours = [], [], [], 0, 0
+    for _ in range(frames):  # interleaved, so load changes hit both alike
+        t0 = time.perf_counter()
+        r = stock.predict(img, **kw)
+        t_stock.append(time.perf_counter() - t0)
+        n_stock = len(r[0].boxes)
+        t0 = time.perf_counter()
+        d = ours.detect_image("cam0", img)
+        t_ours.append(time.perf_counter() - t0)
+        n_ours = len(d)
+        t0 = time.perf_counter()
+        plain_frame()
+        t_plain.append(time.perf_counter() - t0)
+    if tmp is not None:
+        os.unlink(tmp.name)
+    s50, o50, p50 = (float(np.median(t) * 1e3) for t in (t_stock, t_ours, t_plain))
+    return {"stock_p50": s50, "sigma_p50": o50, "ours_without_sigma_p50": p50,
+            "sigma_vs_without_pct": 100.0 * (o50 / p50 - 1.0), "stock_min": float(min(t_stock) * 1e3),
+            "sigma_min": float(min(t_ours) * 1e3), "overhead_p50_pct": 100.0 * (o50 / s50 - 1.0), "frames": frames,
+            "imgsz": imgsz, "image": "640x480", "branch": "one-to-one (NMS-free)" if nms_free else "one-to-many + NMS",
+            "weights": "random (yolo26n-pose.yaml)" if tmp is not None else weights,
+            "detections_stock": n_stock, "detections_sigma": n_ours, "torch_threads": torch.get_num_threads()}
+
+
+def bench_coverage(seeds: int) -> dict[str, Any]:
+    model = load_uncertainty(ARTEFACT)
+    s = Pose2DSettings()
+    held, calib = simulate_samples("two_person", list(range(700, 700 + seeds)), 1000, s, stride=10)
+    c1, c2 = calib.cameras
+    raw = coverage(held, c1, c2, UncertaintyModel.identity("simulated"), cross=False, eps=s.eps_m)
+    scaled = coverage(held, c1, c2, model, cross=False, eps=s.eps_m)
+    cal = coverage(held, c1, c2, model, cross=True, eps=s.eps_m)
+    return {"raw": raw["coverage3d"], "scaled_no_cross": scaled["coverage3d"], "calibrated": cal["coverage3d"],
+            "coverage2d_95": {"raw": raw["coverage2d"], "calibrated": cal["coverage2d"]},
+            "n_joints": cal["n_joints"], "heldout_seeds": [700, 700 + seeds - 1], "artefact": str(ARTEFACT.relative_to(REPO)),
+            "data": "SIMULATED detector on simulator truth"}
+
+
+def bench_tracking(frames: int, seed: int) -> dict[str, Any]:
+    """Two-person scenario through the simulated detector and the multi-person estimator; a valid pose
+    counts for the true person nearest to it (mean joint error < 0.3 m)."""
+    cams = sim_rig(["cam0", "cam1"])
+    calib = calibration(cams)
+    scene = build_scene("two_person", seed)
+    s = Pose2DSettings(seed=seed)
+    est = MultiPersonEstimator(calib, s, Counters())
+    det = SimulatedDetector(s, calib)
+    t0 = time.time() - frames * DT
+    last: dict[str, str] = {}
+    switches, matched, ood, published = 0, 0, 0, 0
+    ids: set[str] = set()
+    times = []
+    for k in range(frames):
+        truths = tuple(sim_truth(h, "two_person", j, cams, k, t0 + k * DT) for h, j in scene.poses_at(k * DT).items())
+        tick = StereoInput(truths[0].stamp, k, est.cams, truths=truths)
+        dets = det.detect(tick)
+        t1 = time.perf_counter()
+        poses = est.estimate(tick, dets, "simulated")
+        times.append(time.perf_counter() - t1)
+        for p in poses:
+            published += 1
+            ids.add(p.human)
+            if p.ood or p.joints is None:
+                ood += 1
+                continue
+            errs = {t.human: float(np.linalg.norm(p.joints - t.joints, axis=1).mean()) for t in truths}
+            h = min(errs, key=errs.get)
+            if errs[h] < 0.3:
+                matched += 1
+                switches += int(h in last and last[h] != p.human)
+                last[h] = p.human
+    return {"id_switches": switches, "ids_created": len(ids), "people": len(scene.humans), "frames": frames,
+            "matched_valid_poses": matched, "ood_poses": ood, "published_poses": published,
+            "estimate_ms_p50": float(np.median(times) * 1e3), "scenario": "two_person", "seed": seed}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--weights", default="", help="YOLO26-pose checkpoint (default: random weights, offline)")
+    ap.add_argument("--frames", type=int, default=15, help="timed frames per path")
+    ap.add_argument("--imgsz", type=int, default=640)
+    ap.add_argument("--nms-free", action="store_true", help="time the one-to-one branch")
+    ap.add_argument("--coverage-seeds", type=int, default=20)
+    ap.add_argument("--tracking-frames", type=int, default=750)
+    ap.add_argument("--skip-latency", action="store_true", help="no torch/ultralytics: coverage and tracking only")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "pose2d.json")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    for noisy in ("services.pose2d.simulated_detector", "pose2d_uncertainty", "services.pose2d.multi_person"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)
+    os.environ.setdefault("YOLO_OFFLINE", "1")
+    os.environ.setdefault("YOLO_AUTOINSTALL", "false")
+    out: dict[str, Any] = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                                       "load_avg_1m": os.getloadavg()[0]}}
+    if not args.skip_latency:
+        out["latency_ms"] = bench_latency(args.weights, args.frames, args.imgsz, args.nms_free)
+        lat = out["latency_ms"]
+        log.info("latency per frame (CPU, %s, %s): stock predict p50 %.1f ms, ours with sigma p50 %.1f ms (%+.1f %%); "
+                 "min %.1f / %.1f ms; our pipeline on the stock fused head (no sigma) p50 %.1f ms (sigma costs %+.1f %%)",
+                 lat["branch"], lat["weights"], lat["stock_p50"], lat["sigma_p50"], lat["overhead_p50_pct"],
+                 lat["stock_min"], lat["sigma_min"], lat["ours_without_sigma_p50"], lat["sigma_vs_without_pct"])
+    out["coverage3d_95"] = bench_coverage(args.coverage_seeds)
+    c = out["coverage3d_95"]
+    log.info("3D chi2 95 %% coverage on held-out simulated projections: raw %.3f, scaled %.3f, calibrated %.3f "
+             "(2D raw %.3f -> %.3f)", c["raw"], c["scaled_no_cross"], c["calibrated"], c["coverage2d_95"]["raw"],
+             c["coverage2d_95"]["calibrated"])
+    out["tracking"] = bench_tracking(args.tracking_frames, 1)
+    t = out["tracking"]
+    log.info("tracking two_person (%d frames): id switches %d, ids %d for %d people, matched valid poses %d, "
+             "estimate p50 %.2f ms", t["frames"], t["id_switches"], t["ids_created"], t["people"],
+             t["matched_valid_poses"], t["estimate_ms_p50"])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    log.info("wrote %s", args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

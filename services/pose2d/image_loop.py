@@ -1,0 +1,68 @@
+"""Main loop of the pose2d service for image backends (YOLO): camera frames -> stereo ticks.
+
+Frames of the two triangulation cameras arrive on ``hrc/camera/<cam>/frame``; the pairer joins the two
+views of one capture (same seq, stamps within tolerance). A detector slower than the camera keeps up by
+dropping: the inbox keeps a short queue, stale frames are rejected by capture stamp, and a pair whose
+stamp is already older than ``stale_s`` when its turn comes is skipped (counted), so latency stays
+bounded and old images never become poses."""
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from services.pose2d.config import Pose2DSettings
+from services.pose2d.detector import StereoInput
+from services.pose2d.pairing import StereoPairer
+from shared import keys
+from shared.inbox import Inbox
+from shared.messages import Frame
+from shared.service import ServiceContext
+
+if TYPE_CHECKING:
+    from services.pose2d.service import Pose2DNode
+
+FRAME_QUEUE = 4
+
+
+def frame_image(frame: Frame) -> np.ndarray:
+    """BGR uint8 image of a frame (JPEG decoded); ValueError when it cannot be decoded."""
+    if frame.encoding == "bgr8":
+        return np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width, 3)
+    img = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None or img.shape[:2] != (frame.height, frame.width):
+        raise ValueError(f"JPEG of {frame.cam} seq={frame.seq} does not decode to {frame.width}x{frame.height}")
+    return img
+
+
+def run_images(ctx: ServiceContext[Pose2DSettings], node: "Pose2DNode") -> None:
+    s, log = ctx.settings, ctx.log
+    cams = node.estimator.cams
+    pairer = StereoPairer(cams, ctx.counters)
+    inbox = Inbox(ctx.session, keys.ALL_FRAMES, Frame, ctx.counters, max_age_s=s.stale_s, queue=FRAME_QUEUE,
+                  name="frame", logger=log)
+    last_log = time.monotonic()
+    try:
+        while not ctx.stop.is_set():
+            rec = inbox.get(timeout=0.1)
+            if rec is not None:
+                pair = pairer.add(rec.msg)
+                if pair is not None:
+                    if time.time() - pair[0].stamp > s.stale_s:
+                        ctx.counters.inc("pairs.stale_skipped")
+                    else:
+                        try:
+                            images = {f.cam: frame_image(f) for f in pair}
+                        except ValueError as exc:
+                            ctx.counters.reject("decode", keys.camera_frame(pair[0].cam), str(exc), log)
+                        else:
+                            node.on_tick(StereoInput(stamp=pair[0].stamp, seq=pair[0].seq, cams=cams, images=images))
+            if time.monotonic() - last_log >= s.log_every_s:
+                last_log = time.monotonic()
+                log.info("triangulation ms p50/p99 %.3f/%.3f; counters %s", *node.estimator.triangulation_ms(),
+                         ctx.counters.snapshot())
+    finally:
+        inbox.undeclare()
+        node.close()
