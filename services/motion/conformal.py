@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from shared.artefacts import file_sha256  # noqa: F401  (re-exported for callers)
 from shared.joints import JOINT_NAMES
 
 COV_FLOOR_M2 = 1e-6  # (1 mm)^2: lambda_max below this is floored, so A stays finite
@@ -100,9 +101,9 @@ def conformal_rank(n: int, eps: float) -> int:
 
 
 def conformal_quantile(scores: np.ndarray, eps: float) -> float:
-    """The ceil((1 - eps)(n + 1))-th smallest finite score (finite-sample corrected split conformal)."""
+    """The ceil((1 - eps)(n + 1))-th smallest score (finite-sample corrected split conformal)."""
     s = np.asarray(scores, dtype=np.float64).ravel()
-    s = s[np.isfinite(s)]
+    s = s[~np.isnan(s)]  # NaN marks "not in this cell/bin"; +inf stays (a miss: conservative)
     k = conformal_rank(int(s.size), eps)
     return float(np.partition(s, k - 1)[k - 1])
 
@@ -358,14 +359,6 @@ def make_artefact(
         n_windows=n_windows, n_sequences=n_sequences, k_pred=a.shape[0], dt_s=dt_s, data=data,
         protocol=protocol, model_id=model_id, model_sha256=model_sha256,
     ).sealed()
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def save_calibration(artefact: CalibrationArtefact, path: str | Path) -> Path:

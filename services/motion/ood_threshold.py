@@ -15,6 +15,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, Field
 
+from services.motion.conformal import CalibrationError
+from services.motion.conformal import conformal_quantile as _sets_quantile
+from services.motion.conformal import conformal_rank as _sets_rank
+
 
 class OodThreshold(BaseModel):
     """A calibrated tau (score <= tau is in distribution)."""
@@ -41,22 +45,24 @@ class OodThreshold(BaseModel):
         return cls.model_validate_json(Path(path).read_text())
 
 
-def conformal_rank(n: int, eps: float) -> int:
-    """ceil((n + 1)(1 - eps)); > n means no finite threshold has the guarantee."""
-    if n < 1 or not 0.0 < eps < 1.0:
-        raise ValueError(f"need n >= 1 and 0 < eps < 1, got n={n}, eps={eps}")
-    return int(math.ceil((n + 1) * (1.0 - eps) - 1e-12))
-
-
 def conformal_quantile(scores: np.ndarray, eps: float) -> float:
-    """The conformal (1 - eps) quantile of ID scores (+inf when n is too small for eps)."""
+    """The conformal (1 - eps) quantile of ID scores (+inf when n is too small for eps); the order
+    statistic itself is conformal.py's, shared with the sphere sets."""
     s = np.asarray(scores, dtype=np.float64).ravel()
     if not np.isfinite(s).all():
         raise ValueError("calibration scores must be finite")
-    r = conformal_rank(s.size, eps)
-    if r > s.size:
+    try:
+        return _sets_quantile(s, eps)
+    except CalibrationError:
         return math.inf
-    return float(np.sort(s)[r - 1])
+
+
+def conformal_rank(n: int, eps: float) -> int:
+    """1-based rank of the conformal quantile; n + 1 when no finite threshold has the guarantee."""
+    try:
+        return _sets_rank(n, eps)
+    except CalibrationError:
+        return n + 1
 
 
 def calibrate_threshold(scores: np.ndarray, eps: float, *, scorer_id: str, calibration: str) -> OodThreshold:

@@ -32,12 +32,14 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import scipy.fft as sfft
 import torch
+
 from scipy.linalg import eigh_tridiagonal
 from torch import nn
 from torch.func import functional_call, jacrev, jvp, vjp, vmap
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from tqdm import tqdm
 
+from shared.artefacts import file_sha256 as sha256_file  # noqa: F401  (re-exported)
 log = logging.getLogger(__name__)
 
 Batch = tuple[torch.Tensor, ...]
@@ -355,14 +357,6 @@ class SluBasis:
         else:
             sketch = IdentitySketch(sk["p"])
         return cls(blob["u_s"].numpy().astype(np.float64), sketch, blob["hyper"])
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def peak_rss_mb() -> float:
