@@ -3,6 +3,8 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+YOLO_VENV ?= .venv-yolo
+YOLO_STAMP := $(YOLO_VENV)/.installed
 DURATION ?=
 export PYTHONPATH := $(CURDIR)
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
@@ -20,9 +22,11 @@ venv: $(STAMP)
 run: $(STAMP)
 	$(PY) -m services $(if $(DURATION),--duration $(DURATION))
 
-## make test: offline compose validation + the whole test suite
-test: $(STAMP) compose-check
+## make test: offline compose validation, the whole test suite, and the YOLO26 backend's tests in
+## their own venv (the real 2D backend is tested, not only the simulator)
+test: $(STAMP) $(YOLO_STAMP) compose-check
 	$(PY) -m pytest -q -p no:cacheprovider tests
+	YOLO_OFFLINE=1 YOLO_CONFIG_DIR=$(CURDIR)/out/ultralytics $(YOLO_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/pose2d/test_yolo_sigma.py
 
 compose-check: $(STAMP)
 	$(VENV)/bin/check-jsonschema --builtin-schema vendor.compose-spec compose.yaml
@@ -51,8 +55,6 @@ bench-faults: $(STAMP)
 	$(PY) -m bench.bench_faults
 
 # Optional YOLO26-pose extra in its own venv (CUDA torch 2.14.1, ~5.5 GB; ~4 min from local wheels).
-YOLO_VENV ?= .venv-yolo
-YOLO_STAMP := $(YOLO_VENV)/.installed
 $(YOLO_STAMP): requirements-yolo.txt
 	test -x $(YOLO_VENV)/bin/python || $(PYTHON) -m venv $(YOLO_VENV)
 	$(YOLO_VENV)/bin/pip install -q -r requirements-yolo.txt

@@ -61,7 +61,10 @@ def bench_latency(weights: str, frames: int, imgsz: int, nms_free: bool) -> dict
     if not weights:  # random weights, saved as a checkpoint so both paths load the very same file
         torch.manual_seed(0)
         tmp = tempfile.NamedTemporaryFile(suffix=".pt", delete=False)
-        torch.save({"model": PoseModel("yolo26n-pose.yaml", nc=1, verbose=False), "train_args": {}}, tmp.name)
+        m = PoseModel("yolo26n-pose.yaml", nc=1, verbose=False)
+        # what a release checkpoint carries: stock predict reads the task and the class count from these
+        m.names, m.task = {0: "person"}, "pose"
+        torch.save({"model": m, "train_args": {"task": "pose"}}, tmp.name)
         weights = tmp.name
     img = _bench_image()
     stock = YOLO(weights, task="pose")
@@ -72,7 +75,7 @@ def bench_latency(weights: str, frames: int, imgsz: int, nms_free: bool) -> dict
 
     plain, _ = load_checkpoint(weights, device="cpu", fuse=False)
     plain.end2end = nms_free
-    plain = plain.float().eval().fuse(verbose=False)
+    plain = plain.float().eval().fuse(verbose=False).to(memory_format=torch.channels_last)
 
     def plain_frame() -> int:
         x, _ = ours.preprocess(img)
@@ -167,7 +170,7 @@ def bench_tracking(frames: int, seed: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", default="", help="YOLO26-pose checkpoint (default: random weights, offline)")
-    ap.add_argument("--frames", type=int, default=15, help="timed frames per path")
+    ap.add_argument("--frames", type=int, default=25, help="timed frames per path")
     ap.add_argument("--imgsz", type=int, default=640)
     ap.add_argument("--nms-free", action="store_true", help="time the one-to-one branch")
     ap.add_argument("--coverage-seeds", type=int, default=20)

@@ -13,8 +13,10 @@ _EPS = 1e-12
 def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance from points p [..., 3] to segments a-b [..., 3] (broadcast)."""
     ab = b - a
-    denom = np.maximum((ab * ab).sum(-1), _EPS)
-    t = np.clip(((p - a) * ab).sum(-1) / denom, 0.0, 1.0)
+    denom = (ab * ab).sum(-1)
+    num = ((p - a) * ab).sum(-1)
+    # Exact for any non-zero length (no absolute floor: a 1 um segment is still a segment).
+    t = np.clip(np.divide(num, denom, out=np.zeros(np.broadcast(num, denom).shape), where=denom > 0), 0.0, 1.0)
     return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 

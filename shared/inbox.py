@@ -64,10 +64,19 @@ class Inbox(Generic[M]):
 
     # Runs on a Zenoh thread: only decode and bookkeeping, no Zenoh calls (the docs forbid them).
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
         key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.forget(key)
+            return
         self.handle(key, sample.payload.to_bytes())
+
+    def forget(self, key: str) -> None:
+        """The producer deleted ``key`` (e.g. a person's track expired): drop what we hold for it."""
+        with self._cv:
+            known = self._latest.pop(key, None) is not None
+            self._last_order.pop(key, None)
+        self.counters.inc(f"deleted.{self.name}")
+        self._log.info("%s deleted by its producer%s", key, "" if known else " (nothing held)")
 
     def handle(self, key: str, payload: bytes) -> Received[M] | None:
         """Validate one payload (also usable without Zenoh, e.g. in tests and replays)."""

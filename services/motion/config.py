@@ -48,6 +48,10 @@ class MotionSettings(BaseSettings):
     max_joint_var_m2: float = Field(1.0, gt=0.0,
                                     description="a pose with a joint variance above this is OOD (m^2)")
     max_pose_age_s: float = Field(0.2, gt=0.0, description="pose3d older than this (capture stamp) = stale")
+    track_expire_s: float = Field(3.0, gt=0.0,
+                                  description="a person seen via '*' with no valid pose for this long is deleted "
+                                              "(occupancy key DELETE); must exceed max_anchor_age_s so the sets "
+                                              "went invalid (robot stopped) first")
     max_anchor_age_s: float = Field(1.0, gt=0.0,
                                     description="ISO sets anchored on an older valid pose are invalid (s)")
     slu: str = Field("", description="SLU_mot scorer 'package.module:factory' (empty: none, always ID)")
@@ -63,6 +67,8 @@ class MotionSettings(BaseSettings):
             raise ValueError(f"cv_window={self.cv_window} must be <= k_in={self.k_in}")
         if self.mode == "conformal" and not self.calibration_path:
             raise ValueError("mode=conformal needs calibration_path (a conformal calibration artefact)")
+        if self.track_expire_s <= self.max_anchor_age_s:
+            raise ValueError(f"track_expire_s={self.track_expire_s} must exceed max_anchor_age_s={self.max_anchor_age_s}")
         if not self.humans:
             raise ValueError("humans must name at least one id or '*'")
         if self.slu and not math.isfinite(self.tau_mot):

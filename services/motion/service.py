@@ -109,6 +109,8 @@ class Track:
     anchor: Anchor | None = None
     last_stamp: float | None = None
     seq: int = 0
+    last_valid_mono: float = 0.0  # monotonic time of the last valid pose (creation time before one)
+    expires: bool = True  # tracks found via '*' expire; configured ids persist
 
 
 @dataclass
@@ -143,7 +145,7 @@ class MotionService:
         now = time.monotonic()
         for h in s.humans:
             if h != WILDCARD:
-                self._track(h, now)
+                self._track(h, now).expires = False
         self.log.info("start predictor=%s mode=%s humans=%s K_I=%d K_P=%d N_req=%d watchdog=%.0f ms v_max=%.2f",
                       self.predictor.name, s.mode, s.humans, s.k_in, s.k_pred, s.n_req, 1e3 * s.watchdog_s, s.v_max)
 
@@ -151,7 +153,7 @@ class MotionService:
         t = Track(human, Algorithm1(self.predictor, self.s.n_req, slu=self.slu, tau_mot=self.s.tau_mot),
                   safety_publisher(self.ctx.session, keys.prediction(human)),
                   safety_publisher(self.ctx.session, keys.occupancy(human)),
-                  deadline=now + self.s.watchdog_s)
+                  deadline=now + self.s.watchdog_s, last_valid_mono=now)
         self.tracks[human] = t
         return t
 
@@ -195,6 +197,7 @@ class MotionService:
         valid = pose_is_valid(msg, self.s.max_joint_var_m2)
         if valid:  # the ISO anchor: last measured pose at its own capture stamp
             track.anchor = self.iso.anchor(msg.joints, msg.covs, msg.stamp)
+            track.last_valid_mono = rec.t_rx_mono
         else:
             self.counters.inc("pose3d.ood")
         if track.last_stamp is not None and stamp < track.last_stamp + 0.5 * self.s.dt:
@@ -207,7 +210,21 @@ class MotionService:
         self.tick(track, stamp, msg.joints, msg.covs, valid, rec.t_rx_mono)
         track.deadline = rec.t_rx_mono + self.s.watchdog_s
 
+    def expire(self, now: float) -> None:
+        """A person gone for ``track_expire_s`` (its sets invalid since ``max_anchor_age_s``) leaves:
+        DELETE on its keys tells every consumer, which then stops holding its last sets."""
+        for human, track in list(self.tracks.items()):
+            if track.expires and now - track.last_valid_mono > self.s.track_expire_s:
+                track.pub_occ.delete()
+                track.pub_pred.delete()
+                track.pub_occ.undeclare()
+                track.pub_pred.undeclare()
+                del self.tracks[human]
+                self.counters.inc("tracks.expired")
+                self.log.info("human %s expired: no valid pose for %.1f s", human, now - track.last_valid_mono)
+
     def watchdog(self, now: float) -> None:
+        self.expire(now)
         for track in self.tracks.values():
             n = 0
             while track.deadline <= now and n < MAX_CATCH_UP_TICKS:

@@ -59,6 +59,7 @@ class TruthGrouper:
         self._group: dict[str, SimTruth] = {}
         self._t_first = 0.0
         self._last_emitted = -1
+        self._last_stamp = -float("inf")  # capture stamp of the last emitted group
         self._last_seen: dict[str, int] = {}  # human -> seq of the last group it was in
 
     def _expected(self) -> set[str]:
@@ -69,17 +70,24 @@ class TruthGrouper:
         for h in self._group:
             self._last_seen[h] = self._seq  # type: ignore[assignment]
         self._last_emitted = self._seq  # type: ignore[assignment]
+        self._last_stamp = max(t.stamp for t in group)
         self._seq, self._group = None, {}
         return group
 
     def add(self, truth: SimTruth, now: float) -> list[list[SimTruth]]:
         """Add one truth; returns the groups completed by it (zero, one or two, oldest first)."""
+        out: list[list[SimTruth]] = []
+        if truth.seq <= self._last_emitted and truth.stamp > self._last_stamp:
+            # A restarted camera counts seq from 0 again while time moves on: start over.
+            self.counters.inc("grouping.producer_restart")
+            if self._seq is not None:
+                out.append(self._emit())
+            self._last_emitted, self._last_seen = -1, {}
         if truth.seq <= self._last_emitted:
             self.counters.inc("grouping.late")
             # a new (or returning) person: waited for from the next tick on
             self._last_seen[truth.human] = max(self._last_seen.get(truth.human, -1), truth.seq)
-            return []
-        out: list[list[SimTruth]] = []
+            return out
         if self._seq is not None and truth.seq > self._seq:
             out.append(self._emit())
         if self._seq is None:

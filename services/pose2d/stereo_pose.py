@@ -23,6 +23,7 @@ from services.pose2d.triangulation import (
     triangulate,
     undistort_with_cov,
 )
+from services.pose2d.uncertainty import UncertaintyModel
 from shared.codec import validate
 from shared.errors import WireError
 from shared.messages import Calibration, Pose3D, SimTruth
@@ -71,7 +72,7 @@ class StereoPoseEstimator:
         self.cams = (self.cam1.cam, self.cam2.cam)
         self.P1 = projection_matrix(self.cam1.K, self.cam1.R, self.cam1.t)
         self.P2 = projection_matrix(self.cam2.K, self.cam2.R, self.cam2.t)
-        self.model = CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
+        self.model: CrossViewModel | UncertaintyModel = CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
         self.calibrator = CrossViewCalibrator(settings.calibrate_frames) if settings.cross_view == "calibrate" else None
         self.tri_s: list[float] = []  # recent triangulation times (undistort + DLT + propagation)
 

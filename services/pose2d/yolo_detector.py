@@ -18,7 +18,8 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
+
 
 import cv2
 import numpy as np
@@ -26,6 +27,11 @@ import numpy as np
 from services.pose2d.detector import Detection2D, ImageDetector
 
 SOURCE = "yolo"
+# SLU_2D hook (paper Sec. III-D, for the 2D detector): called with the model, the letterboxed input
+# tensor and the kept rows (N, 91); returns N OOD scores (higher = more out of distribution) that become
+# Detection2D.ood_score -> Pose3D.ood_score. The SLU implementation (services/motion/slu.py, generic over
+# a torch module) is not wired to the YOLO model yet: with no scorer the score is None (not computed).
+OodScorer = Callable[[Any, Any, np.ndarray], np.ndarray]
 # COCO keypoint index of each of our 13 joints (shared.joints order): nose, shoulders, elbows, wrists,
 # hips, knees, ankles.
 COCO_TO_OURS = np.array([0, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16])
@@ -175,7 +181,7 @@ class YoloPoseDetector(ImageDetector):
 
     def __init__(self, weights: str | Path | Any, device: str = "auto", imgsz: int = 640, conf: float = 0.25,
                  iou: float = 0.7, nms_free: bool = False, max_det: int = 20, fuse: bool = True,
-                 logger: logging.Logger | None = None) -> None:
+                 ood_scorer: OodScorer | None = None, logger: logging.Logger | None = None) -> None:
         import torch
 
         from ultralytics.nn.modules.head import Pose26
@@ -190,8 +196,13 @@ class YoloPoseDetector(ImageDetector):
         model = model.float().eval()
         if fuse:
             model.fuse(verbose=False)
-        self.model = model.to(self.device)
+        model = model.to(self.device)
+        if self.device.type == "cpu":  # oneDNN convolutions are faster in NHWC (ultralytics' predictor does the same)
+            model = model.to(memory_format=torch.channels_last)
+        self.model = model
         self.head = head
+        self.ood_scorer = ood_scorer
+        self._last_input: Any = None
         self.log.info("YOLO26-pose %s on %s: imgsz=%d branch=%s conf=%.2f (sigma kept)", where, self.device, imgsz,
                       "one-to-one (NMS-free)" if nms_free else "one-to-many + NMS", conf)
 
@@ -213,6 +224,7 @@ class YoloPoseDetector(ImageDetector):
         from ultralytics.utils.nms import non_max_suppression
 
         x, info = self.preprocess(image)
+        self._last_input = x
         with torch.inference_mode():
             y = self.model(x)
             y = y[0] if isinstance(y, (tuple, list)) else y
@@ -221,8 +233,10 @@ class YoloPoseDetector(ImageDetector):
 
     def detect_image(self, cam: str, image: np.ndarray) -> list[Detection2D]:
         rows, info = self.raw_rows(image)
+        scores = (np.asarray(self.ood_scorer(self.model, self._last_input, rows), float).reshape(-1)
+                  if self.ood_scorer is not None and len(rows) else np.full(len(rows), np.nan))
         out = []
-        for r in rows:
+        for r, sc in zip(rows, scores):
             kp = r[6:6 + 3 * NUM_COCO].reshape(NUM_COCO, 3)
             sig = r[6 + 3 * NUM_COCO:6 + 5 * NUM_COCO].reshape(NUM_COCO, 2)
             xy = info.to_original(kp[:, :2])[COCO_TO_OURS]
@@ -232,5 +246,6 @@ class YoloPoseDetector(ImageDetector):
             box = np.concatenate([info.to_original(r[0:2]), info.to_original(r[2:4])])
             out.append(Detection2D(cam=cam, keypoints=xy.astype(np.float64), cov=cov,
                                    confidence=kp[COCO_TO_OURS, 2].astype(np.float64), box=box.astype(np.float64),
-                                   score=float(r[4]), source=SOURCE))
+                                   score=float(r[4]), source=SOURCE,
+                                   ood_score=float(sc) if np.isfinite(sc) else None))
         return out

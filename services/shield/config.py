@@ -28,7 +28,7 @@ class ShieldSettings(BaseSettings):
     cycle_s: float = Field(0.010, gt=0.0, le=0.1, description="shield cycle period (s)")
     v_human: float = Field(DEPLOYMENT_SPEED, gt=0.0, description="human speed bound (m/s) for set growth")
     max_data_age_s: float = Field(0.2, gt=0.0, description="occupancy older than this (capture stamp) is stale")
-    watchdog_s: float = Field(0.1, gt=0.0, description="no occupancy arrival for this long (s) = missing")
+    watchdog_s: float = Field(0.08, gt=0.0, description="no occupancy arrival for this long (s) = missing (2 frame periods at 25 Hz; keeps a hung producer -> STOP under 100 ms)")
     max_future_s: float = Field(0.05, ge=0.0, description="capture stamp further ahead than this = invalid")
     reject_hold_s: float = Field(0.5, ge=0.0, description="a rejection on a key without valid data holds STOP this long")
     reaction_time_s: float = Field(0.02, ge=0.0, description="T_r: cycle + transport + controller (s)")

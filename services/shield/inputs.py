@@ -40,6 +40,11 @@ class OccupancyInbox(Inbox[Occupancy]):
                 self._rejected[key] = time.monotonic()
         return rec
 
+    def forget(self, key: str) -> None:
+        super().forget(key)
+        with self._rej_lock:
+            self._rejected.pop(key, None)
+
     def streams(self) -> list[StreamState]:
         latest = self.latest()
         with self._rej_lock:

@@ -187,3 +187,20 @@ def test_truth_grouper_completes_ticks_and_learns_new_people():
     a3 = sim_truth(calib, STANDING, 3, t + 3 * DT, "a")
     a4 = sim_truth(calib, STANDING, 4, t + 4 * DT, "a")
     assert g.add(a3, 0.12) == [] and g.add(a4, 0.16) == [[a3]]  # a newer seq completes the older tick
+
+
+def test_truth_grouper_follows_a_restarted_camera():
+    """A restarted camera counts seq from 0 while its stamps move on: not 'late', a new start."""
+    calib = rig()
+    c = Counters()
+    g = TruthGrouper(c, wait_s=0.02)
+    t = time.time() - 14.0
+    for seq in range(200, 203):
+        g.add(sim_truth(calib, STANDING, seq, t + seq * DT, "a"), seq * DT)
+    late = sim_truth(calib, STANDING, 201, t + 201 * DT, "a")
+    assert g.add(late, 9.0) == [] and c.get("grouping.late") == 1
+    r0 = sim_truth(calib, STANDING, 0, t + 300 * DT, "a")
+    assert g.add(r0, 12.0) == [[r0]]
+    assert c.get("grouping.producer_restart") == 1 and c.get("grouping.late") == 1
+    r1 = sim_truth(calib, STANDING, 1, t + 301 * DT, "a")
+    assert g.add(r1, 12.04) == [[r1]]

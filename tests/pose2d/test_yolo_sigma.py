@@ -136,3 +136,18 @@ def test_detect_model_is_refused():
 
     with pytest.raises(YoloWeightsError, match="not Pose26"):
         YoloPoseDetector(DetectionModel("yolo26n.yaml", verbose=False), device="cpu", imgsz=IMGSZ)
+
+
+def test_ood_scorer_hook_reaches_the_detections(model, image):
+    """SLU_2D plugs in here: the scorer sees the model, the letterboxed input and the kept rows."""
+    seen = {}
+
+    def scorer(m, x, rows):
+        seen["shape"] = tuple(x.shape)
+        return np.arange(len(rows), dtype=float) / 10.0
+
+    det = YoloPoseDetector(copy.deepcopy(model), device="cpu", imgsz=IMGSZ, conf=0.0, max_det=3, ood_scorer=scorer)
+    dets = det.detect_image("cam0", image)
+    assert seen["shape"] == (1, 3, 128, 160) and [d.ood_score for d in dets] == [0.0, 0.1, 0.2]
+    plain = YoloPoseDetector(copy.deepcopy(model), device="cpu", imgsz=IMGSZ, conf=0.0, max_det=3)
+    assert all(d.ood_score is None for d in plain.detect_image("cam0", image))

@@ -123,7 +123,10 @@ def profile(name: str) -> ProfileConfig:
     if name == "literature":
         return ProfileConfig(
             name="literature",
-            model=MotionModelConfig(num_joints=22, canonicalize=False),
+            # embed_norm=False: the per-token LayerNorm after the embedding discards motion
+            # amplitude; A/B on this CPU, 400 steps: S11 val MPJPE 40.4 vs 43.4 mm. The shipped
+            # deployment model (trained first) keeps the LayerNorm.
+            model=MotionModelConfig(num_joints=22, canonicalize=False, embed_norm=False),
             augment=AugmentConfig(time_reversal_p=0.5),
             stages=_stages(False, stage1_steps=9000, stage1_minutes=36.0, tail_minutes=(4.0, 5.0)),
             final_stage=3,

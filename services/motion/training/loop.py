@@ -168,12 +168,9 @@ def stage_loss(
 
 def load_checkpoint_model(path: Path) -> DCTFormer:
     """Rebuild a model from a training or shipped checkpoint (config stored inside)."""
-    from services.motion.model_config import MotionModelConfig
+    from services.motion.learned_predictor import load_model
 
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    model = DCTFormer(MotionModelConfig(**ckpt["model_config"]))
-    model.load_state_dict(ckpt["model"])
-    return model
+    return load_model(path).train()
 
 
 def run_stage(
@@ -249,7 +246,7 @@ def run_stage(
         torch.save(
             {"model": model.state_dict(), "optim": opt.state_dict(), "step": step, "best": best,
              "ref_mpjpe": ref_mpjpe, "np_rng": rng.bit_generator.state, "torch_gen": gen.get_state(),
-             "torch_rng": torch.get_rng_state(), "model_config": prof.model.model_dump(mode="json"),
+             "torch_rng": torch.get_rng_state(), "model_config": model.cfg.model_dump(mode="json"),
              "profile": prof_name, "stage": stage_no, "minutes": minutes()},
             path,
         )
