@@ -98,13 +98,18 @@ def latency(model_path: Path, n: int = 1000) -> dict[str, float]:
     poses = rng.normal(size=(50, 13, 3)) * 0.05 + [1.0, 0.5, 1.0]
     for _ in range(100):
         pred.predict(poses, None)
-    times = []
+    times, cpu = [], []
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         pred.predict(poses, None)
         times.append((time.perf_counter() - t0) * 1000.0)
+        cpu.append((time.thread_time() - c0) * 1000.0)
+    # Wall time is what the service sees; thread CPU time is the inference cost without the
+    # waits for a core that a shared machine adds (the p99 gap between the two is contention).
     return {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99)),
-            "mean": float(np.mean(times)), "calls": n, "threads": 1, "runtime": "torchscript (frozen)"}
+            "mean": float(np.mean(times)), "cpu_p50": float(np.percentile(cpu, 50)),
+            "cpu_p99": float(np.percentile(cpu, 99)), "calls": n, "threads": 1,
+            "runtime": "torchscript (frozen)"}
 
 
 def _row(name: str, vals: list[float], extra: str = "") -> str:
@@ -201,7 +206,8 @@ def report(out: dict[str, Any]) -> None:
     if "latency_ms" in out:
         lat = out["latency_ms"]
         lines.append(f"\nLatency batch 1, 1 thread, {lat['runtime']}: p50 {lat['p50']:.2f} ms, "
-                     f"p99 {lat['p99']:.2f} ms ({lat['calls']} calls; load average "
+                     f"p99 {lat['p99']:.2f} ms wall; thread CPU p50 {lat['cpu_p50']:.2f} / p99 "
+                     f"{lat['cpu_p99']:.2f} ms ({lat['calls']} calls; load average "
                      f"{lat['loadavg_1min']:.1f} on {out['machine']['cpus']} CPUs)")
     print("\n".join(lines))  # noqa: T201 - a benchmark's table is its output
 

@@ -12,6 +12,14 @@ Latency: the motion service's per-tick path in process (decode pose3d -> validit
 with SLU_mot -> ISO occupancy + prediction messages -> encode), one thread, transport excluded.
 ``python -m bench.bench_pipeline [--frames-per-seq 300]``: S5 is subsampled (first frames of each
 sequence, phase 0) to stay within a few minutes; the printout says how much.
+
+2D noise (``--noise training``, default): the simulated detector is set to the noise f_mot's stage-4
+training used (services/motion/training/estimated_inputs.py): median 2-D std 4 px at f = 1000 px, i.e.
+the same angular error at this rig's focal length, log-normal spread 0.4, no unreported 3-D offset
+(training noise is exactly the reported covariance). Remaining differences: the detector's noise is
+iid per frame (training: AR(1), rho 0.7-0.9) and scaled per joint by COCO OKS constants (training:
+x1.5 at wrists/ankles). ``--noise detector`` keeps the detector's own defaults (~4x larger).
+Algorithm 1 runs with the documented ``hold_last_pose`` deviation (pipeline.py) unless ``--strict``.
 """
 from __future__ import annotations
 
@@ -39,7 +47,9 @@ from services.motion.slu_motion import DEFAULT_BASIS_PATH, EPS_OOD, build_slu_sc
 from services.motion.windows import load_sequences
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import StereoInput
-from services.pose2d.simulated_detector import SimulatedDetector
+from services.pose2d.simulated_detector import KAPPA, SimulatedDetector, person_box
+from services.motion.training.estimated_inputs import FOCAL_PX as TRAIN_FOCAL_PX
+from services.motion.training.estimated_inputs import MEDIAN_SIGMA_PX as TRAIN_SIGMA_PX
 from services.pose2d.stereo_pose import StereoPoseEstimator
 from shared.codec import decode, encode
 from shared.joints import NUM_JOINTS
@@ -88,6 +98,19 @@ def chain_tau(seqs: list[tuple[np.ndarray, list[bytes]]], slu, settings: MotionS
                                            f"all-valid windows (stride {stride})")
 
 
+def training_noise_alpha(frames: np.ndarray, rig: list, margin: float) -> float:
+    """Detector alpha whose median 2-D std (over joints and frames) equals the stage-4 training's
+    4 px at f = 1000 px, at this rig's focal length (same angular error)."""
+    target = TRAIN_SIGMA_PX * float(rig[0].K[0, 0]) / TRAIN_FOCAL_PX
+    sizes = []
+    for cam in rig:
+        for joints in frames:
+            uv, _, in_view = cam.project(joints)
+            box = person_box(uv, in_view, margin)
+            sizes.append(float(np.sqrt(max((box[2] - box[0]) * (box[3] - box[1]), 1.0))))
+    return target / (float(np.median(KAPPA)) * float(np.median(sizes)))
+
+
 def run_nreq(n_req: int, seqs: list[tuple[np.ndarray, list[bytes]]], predictor: LearnedPredictor, slu, tau: float,
              settings: MotionSettings, timing: bool) -> dict[str, object]:
     k_pred = predictor.k_pred
@@ -95,10 +118,12 @@ def run_nreq(n_req: int, seqs: list[tuple[np.ndarray, list[bytes]]], predictor: 
                        r_min=settings.meas_radius_min_m, max_anchor_age_s=settings.max_anchor_age_s)
     ticks = h_invalid = accepted = pose_invalid = slu_ood = 0
     errs: list[float] = []
+    held = 0
     lat: list[float] = []
     lat_pred: list[float] = []
     for frames, msgs in seqs:
-        alg = Algorithm1(predictor, n_req, slu=slu, tau_mot=tau)
+        alg = Algorithm1(predictor, n_req, slu=slu, tau_mot=tau, hold_last_pose=settings.hold_last_pose,
+                         hold_cov_m2=settings.hold_cov_m2)
         anchor = None
         for k, raw in enumerate(msgs):
             t0 = time.perf_counter()
@@ -133,11 +158,12 @@ def run_nreq(n_req: int, seqs: list[tuple[np.ndarray, list[bytes]]], predictor: 
                 errs.append(float(np.linalg.norm(res.means - frames[k + 1:k + 1 + k_pred], axis=-1).mean() * 1e3))
             elif res.accepted:
                 accepted += 1
+        held += alg.held
     out: dict[str, object] = {
         "h_invalid_pct": 100.0 * h_invalid / ticks, "motion_valid_pct": 100.0 * accepted / ticks,
         "mpjpe_mm": float(np.mean(errs)) if errs else float("nan"), "ticks": ticks,
         "pose_invalid_pct": 100.0 * pose_invalid / sum(len(m) for _, m in seqs),
-        "slu_mot_ood_pct": 100.0 * slu_ood / ticks,
+        "slu_mot_ood_pct": 100.0 * slu_ood / ticks, "held_pose_ticks": held,
         "paper": dict(zip(("h_invalid_pct", "motion_valid_pct", "mpjpe_mm"), PAPER[n_req])),
     }
     if timing:
@@ -152,6 +178,9 @@ def main() -> None:
     ap.add_argument("--basis", type=Path, default=DEFAULT_BASIS_PATH)
     ap.add_argument("--frames-per-seq", type=int, default=300, help="first frames of each S5 sequence (0 = all)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise", choices=["training", "detector"], default="training",
+                    help="2D noise: the motion model's stage-4 training noise, or the detector's defaults")
+    ap.add_argument("--strict", action="store_true", help="the paper's strict line 10 (no hold_last_pose)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -162,10 +191,16 @@ def main() -> None:
         raise SystemExit(f"no calibrated tau next to {args.basis}: run python -m services.motion.slu_motion calibrate")
     tau = slu.tau.tau
     predictor = LearnedPredictor(load_model(args.model), name=f"dct_former:{args.model.stem}")
-    settings = MotionSettings()
+    settings = MotionSettings(hold_last_pose=not args.strict)
     rig = sim_rig(CAMS)
     calib = calibration(rig, stamp=T0)
     p2 = Pose2DSettings(seed=args.seed)
+    if args.noise == "training":
+        probe = [ReplayMotion(s.positions, 25.0).frames[::25] for s in load_sequences(("S11",), "deployment")
+                 if s.phase == 0]
+        alpha = training_noise_alpha(np.concatenate(probe), rig, p2.box_margin)
+        p2 = Pose2DSettings(seed=args.seed, alpha=alpha, frame_log_sigma=0.4, offset_std_m=0.0,
+                            offset_frame_std_m=0.0)
     detector = SimulatedDetector(p2, calib)
     est = StereoPoseEstimator(calib, p2, Counters())
 
@@ -205,6 +240,10 @@ def main() -> None:
         "test": f"S5 deployment protocol, phase 0, first {args.frames_per_seq or 'all'} frames of each of "
                 f"{n_seq} sequences: {used} of {total} phase-0 frames",
         "pose2d": "SIMULATED detector (seeded OOD events, ood_rate 0.05) + stereo triangulation, sim_rig(cam0, cam1)",
+        "noise": args.noise, "detector_alpha": p2.alpha, "detector_frame_log_sigma": p2.frame_log_sigma,
+        "detector_offset_std_m": [p2.offset_std_m, p2.offset_frame_std_m],
+        "algorithm1_line10": "strict (paper: NaN M[0] appended)" if args.strict else
+                             f"DEVIATION hold_last_pose (NaN M[0] -> last finite pose of H, cov {settings.hold_cov_m2} m^2 I, v=0)",
         "tau_mot": tau, "tau_mot_calibration": thr.calibration, "tau_mot_cal_windows_exceedance": thr.empirical_exceedance,
         "tau_shipped": slu.tau.tau, "tau_shipped_calibration": slu.tau.calibration,
         "nreq_3_with_shipped_tau": {k: shipped[k] for k in ("h_invalid_pct", "motion_valid_pct", "mpjpe_mm",
@@ -215,6 +254,9 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"bench-pipeline (Table III) on {res['setup']['test']}")  # type: ignore[index]
+    print(f"2D stage: SIMULATED detector, noise={args.noise} (alpha {p2.alpha:.3f}, frame log-sigma "
+          f"{p2.frame_log_sigma}, unreported offsets {p2.offset_std_m}/{p2.offset_frame_std_m} m); Algorithm 1 line 10: "
+          f"{res['setup']['algorithm1_line10']}")  # type: ignore[index]
     print(f"{'N_req':>5s} | {'H invalid %':>11s} {'motion valid %':>14s} {'MPJPE mm':>9s} | paper: "
           f"{'H inv':>6s} {'valid':>6s} {'MPJPE':>6s} | SLU OOD %  pose OOD %")
     for n_req in (3, 10, 50):

@@ -7,14 +7,22 @@ sample reaches the shield ``LATENCY_S`` later as an Occupancy built by the motio
 artefact in models/); the shield runs its real cycle (services/shield/decision.py, failsafe.py) at
 10 ms; the simulated robot executes the verified plans. The same run with both set types:
 
-- ``conformal``: predicted steps with conformal radii (models/calibration_constant_velocity_*),
-  step 0 the current measurement; OOD frames fall back to ISO sets (fallback flag), as motion does;
-- ``iso``: ISO 13855 balls r_meas + v_max t around the last valid measured pose.
+- ``conformal``: predicted steps with conformal radii, step 0 the current measurement; the learned
+  deployment model (models/motion_deployment_j13.pt, 50 observed frames) with its max-score
+  calibration when both files exist, else the constant-velocity predictor with its max-score
+  calibration (``setup.set_types`` says which ran); OOD frames fall back to ISO sets (fallback flag)
+  and break the input window, as motion does;
+- ``conformal_cv``: constant-velocity predictor with the paper's per-cell calibration (extra row);
+- ``iso``: ISO 13855 balls r_meas + v_max t around the last valid measured pose;
+- ``unshielded`` (control, no cycle timings): the shield off, full speed every cycle, so the contact
+  metric is shown to fire when nothing stops the robot.
 
 Scenarios: walk_1.6 (walk towards the robot at 1.6 m/s), reach_2.0 (reach into the workspace at
 2.0 m/s), ood_burst (approach_reach with 1 s of OOD frames around the reach), camera_dropout
-(approach_reach with 0.6 s without frames), sprint_2.5 (run at 2.5 m/s while the shield assumes
-v_max = 2.0 m/s: contacts are possible there, and reported).
+(approach_reach with 0.6 s without frames), sprint_2.5 (camera scenario sprint_reach_2p5: run at
+2.5 m/s to 0.6 m from the base and reach at 2.5 m/s into the robot's path while the shield assumes
+v_max = 2.0 m/s: contacts at speed are possible there and reported; also swept over seeds,
+``sprint_2.5_seeds``).
 
 Per scenario and set type: ``contacts_at_speed`` (episodes where a ground-truth body-part capsule,
 radius = half the part thickness of shared/body.py, touches a robot link capsule, secure radius not
@@ -22,7 +30,7 @@ included, while any joint moves), ``time_full_speed_s`` (path speed >= 0.99 of n
 ``cycles_completed`` (pick-and-place loops). Top level: shield cycle ``cycle_ms.p50/p99`` (wall
 clock of one decision over all runs; this 2-core machine is shared, so CPU time is reported too).
 
-Run: ``python -m bench.bench_shield`` (writes bench/results/shield.json; about a minute).
+Run: ``python -m bench.bench_shield`` (writes bench/results/shield.json; a few minutes).
 """
 from __future__ import annotations
 
@@ -37,9 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.camera.simulation.scenario import HumanScript, Scenario, stand, walk
 from services.camera.simulation.scene import build_scene
-from services.camera.simulation.scripted import ScriptedMotion
 from services.motion.constant_velocity import ConstantVelocityPredictor
 from services.motion.iso13855 import Iso13855Sets
 from services.motion.occupancy_builder import ArtefactRadii, occupancy_message, predicted_sets
@@ -58,14 +64,20 @@ from shared.joints import NUM_JOINTS
 log = logging.getLogger("bench.shield")
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "shield.json"
-# Set types: ISO 13855, and conformal sets of the constant-velocity predictor with a calibration
-# artefact of bench/bench_conformal.py. "conformal" uses the paper's per-cell calibrator at eps 0.01
-# (the paper's Table II row); the joint max-score calibrator at eps 0.001 runs as an extra row.
-SET_TYPES: dict[str, Path | None] = {
-    "conformal": ROOT / "models" / "calibration_constant_velocity_paper_eps0.01.json",
-    "iso": None,
-    "conformal_maxscore_eps0.001": ROOT / "models" / "calibration_constant_velocity_maxscore_eps0.001.json",
-}
+# Set types. "conformal": the learned deployment model (models/motion_deployment_j13.pt, predict on
+# 50 observed frames) with its joint max-score calibration at eps 0.01 from bench/bench_conformal.py,
+# when both files are there; otherwise (recorded in setup.predictors) the constant-velocity predictor
+# with its max-score calibration. "conformal_cv": the constant-velocity predictor with the paper's
+# per-cell calibrator at eps 0.01, as an extra row. "iso": ISO 13855 balls.
+LEARNED_MODEL = ROOT / "models" / "motion_deployment_j13.pt"
+LEARNED_CAL = ROOT / "models" / "calibration_motion_deployment_j13_maxscore_eps0.01.json"
+CV_MAXSCORE_CAL = ROOT / "models" / "calibration_constant_velocity_maxscore_eps0.01.json"
+CV_PAPER_CAL = ROOT / "models" / "calibration_constant_velocity_paper_eps0.01.json"
+SET_TYPES: dict[str, str] = {"conformal": "learned_or_cv", "iso": "iso", "conformal_cv": "cv_paper"}
+# Control row: the same robot with the shield off (full-speed plan every cycle, people ignored). It
+# shows that the contact metric fires when nothing stops the robot (the check is not vacuous).
+CONTROL = "unshielded"
+SPRINT_SEEDS = 6  # sprint_2.5 is also run over seeds 0..5 (start azimuth / distance jitter): sprint_2.5_seeds
 CAM_DT = 0.04  # 25 Hz camera
 K_PRED = 10
 LATENCY_S = 0.08  # capture -> occupancy at the shield (frame, inference, transport; shield.md §2.5)
@@ -76,16 +88,9 @@ MOVING_RAD_S = 1e-4
 FULL_SPEED = 0.99
 
 
-# The camera's sprint_2p5 stops 1.0 m from the base, outside the robot's reach; the check is only
-# shown not to be vacuous by a sprint that ends inside the cell (0.45 m from the base).
-SPRINT_INTO_CELL = Scenario(
-    "sprint_into_cell_2p5", (HumanScript(start_distance=4.0, phases=(stand(1.0), walk(0.45, 2.5), stand(1.0))),),
-    speed_cap_mps=3.0, description="run at 2.5 m/s to 0.45 m from the robot base")
-
-
 @dataclass(frozen=True)
 class ScenarioSpec:
-    scene: str | Scenario  # camera scenario name, or a Scenario defined here
+    scene: str  # camera scenario name (services/camera/simulation/scenario.py)
     duration_s: float
     ood: tuple[float, float] | None = None  # OOD frames in [t0, t1)
     dropout: tuple[float, float] | None = None  # no frames in [t0, t1)
@@ -96,19 +101,52 @@ SCENARIOS: dict[str, ScenarioSpec] = {
     "reach_2.0": ScenarioSpec("reach_2p0", 20.0),
     "ood_burst": ScenarioSpec("approach_reach", 20.0, ood=(2.2, 3.2)),
     "camera_dropout": ScenarioSpec("approach_reach", 20.0, dropout=(2.4, 3.0)),
-    "sprint_2.5": ScenarioSpec(SPRINT_INTO_CELL, 20.0),
+    # run at 2.5 m/s to 0.6 m and reach at 2.5 m/s into the robot's path, against 2.0 m/s sets
+    "sprint_2.5": ScenarioSpec("sprint_reach_2p5", 20.0),
 }
+
+
+@dataclass
+class SetModel:
+    """How one set type is built: predictor (None = ISO only), its window length, calibration."""
+
+    name: str
+    predictor: object | None
+    k_in: int
+    calibration: Path | None
+    model_path: Path | None = None
+
+
+def set_model(kind: str, cache: dict) -> SetModel:
+    if kind in cache:
+        return cache[kind]
+    if kind == "iso":
+        m = SetModel("iso13855", None, 1, None)
+    elif kind == CONTROL:
+        m = SetModel(CONTROL, None, 1, None)
+    elif kind == "learned_or_cv" and LEARNED_MODEL.is_file() and LEARNED_CAL.is_file():
+        from services.motion.learned_predictor import load_predictor
+        pred = load_predictor(LEARNED_MODEL)
+        m = SetModel(pred.name, pred, pred.k_in, LEARNED_CAL, LEARNED_MODEL)
+    elif kind == "learned_or_cv":
+        log.warning("learned model or its calibration missing (%s, %s): conformal row uses the constant-velocity "
+                    "predictor with %s", LEARNED_MODEL.name, LEARNED_CAL.name, CV_MAXSCORE_CAL.name)
+        m = SetModel("constant_velocity(window=2)", ConstantVelocityPredictor(k_in=2, k_pred=K_PRED, dt=CAM_DT), 2, CV_MAXSCORE_CAL)
+    else:
+        m = SetModel("constant_velocity(window=2)", ConstantVelocityPredictor(k_in=2, k_pred=K_PRED, dt=CAM_DT), 2, CV_PAPER_CAL)
+    cache[kind] = m
+    return m
 
 
 class OccupancySource:
     """Simulated camera + motion service for one person: Occupancy per frame, both set types."""
 
-    def __init__(self, artefact: Path | None, t0_epoch: float) -> None:
-        self.sets = "iso" if artefact is None else "conformal"
+    def __init__(self, model: SetModel, t0_epoch: float) -> None:
+        self.model = model
         self.t0 = t0_epoch
         self.iso = Iso13855Sets(V_MAX, K_PRED, CAM_DT)
-        self.pred = ConstantVelocityPredictor(k_in=2, k_pred=K_PRED, dt=CAM_DT)
-        self.radii = ArtefactRadii(str(artefact)) if artefact is not None else None
+        self.radii = (ArtefactRadii(str(model.calibration), str(model.model_path) if model.model_path else None)
+                      if model.calibration is not None else None)
         self.anchor = None
         self.hist: list[np.ndarray] = []
         self.seq = 0
@@ -118,20 +156,22 @@ class OccupancySource:
         """Occupancy for a frame captured at ``t_capture`` (pose None = OOD frame)."""
         stamp = self.t0 + t_capture
         ood = pose is None
+        k_in = self.model.k_in
         if not ood:
             self.anchor = self.iso.anchor(pose, self.covs, stamp)
-            self.hist = (self.hist + [pose])[-2:]
+            self.hist = (self.hist + [pose])[-k_in:]
         else:
             self.hist = []  # Algorithm 1: an OOD frame breaks the window
         iso_sets = self.iso.sets(stamp, self.anchor, NUM_JOINTS)
         self.seq += 1
-        if self.sets == "iso" or ood or len(self.hist) < 2:
+        if self.model.predictor is None or ood or len(self.hist) < k_in:
             return occupancy_message("h0", self.seq, stamp, iso_sets, mode="iso13855", v_max=V_MAX,
                                      model_id="iso13855", fallback=ood, ood=ood)
-        means, covs = self.pred.predict(np.stack(self.hist), None)  # calibrated on ground-truth inputs
+        # ground-truth inputs with the model's nominal input covariance (as calibrated)
+        means, covs = self.model.predictor.predict(np.stack(self.hist), None)
         built = predicted_sets(iso_sets, means, covs, self.radii)
         return occupancy_message("h0", self.seq, stamp, built.sets, mode="conformal", v_max=V_MAX,
-                                 model_id=self.pred.name, epsilon=self.radii.epsilon,
+                                 model_id=self.model.name, epsilon=self.radii.epsilon,
                                  calibration_id=self.radii.calibration_id, fallback=built.fallback)
 
 
@@ -142,15 +182,13 @@ def truth_clearance(pose: np.ndarray, q: np.ndarray) -> float:
     return float(pairwise_capsule_clearance(ra[0], rb[0], rr - panda.SECURE_RADIUS, ha, hb, PART_EXTRA).min())
 
 
-def run_episode(name: str, spec: ScenarioSpec, sets: str, seed: int, cfg: ShieldSettings) -> tuple[dict, list, list]:
-    if isinstance(spec.scene, Scenario):
-        motion = ScriptedMotion(spec.scene, 0, seed)
-    else:
-        motion = build_scene(spec.scene, seed).humans[0].motion
+def run_episode(name: str, spec: ScenarioSpec, model: SetModel, seed: int, cfg: ShieldSettings) -> tuple[dict, list, list]:
+    sets = model.name
+    motion = build_scene(spec.scene, seed).humans[0].motion
     cell = build_cell(cfg)
     robot = SimulatedRobot(cell.path)
     t0_epoch = time.time() - spec.duration_s - 60.0  # sane, past capture stamps
-    src = OccupancySource(SET_TYPES[sets], t0_epoch)
+    src = OccupancySource(model, t0_epoch)
     pending: list[tuple[float, object]] = []
     latest: Received | None = None
     next_capture = 0.0
@@ -177,12 +215,16 @@ def run_episode(name: str, spec: ScenarioSpec, sets: str, seed: int, cfg: Shield
         streams = [StreamState(key, "h0", latest, None)] if latest is not None else []
         state = robot.path_state()
         w0, c0 = time.perf_counter(), time.thread_time()
-        verdict, res = decide_verified(streams, t0_epoch + t, t, True, cell.failsafe, state, cfg)
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.thread_time() - c0)
-        states[verdict.state] = states.get(verdict.state, 0) + 1
-        if res is not None and res.plan is not None:
-            robot.execute(res.plan)
+        if model.name == CONTROL:
+            robot.execute(cell.failsafe.candidate(state, 1.0))
+            states["CONTINUE"] = states.get("CONTINUE", 0) + 1
+        else:
+            verdict, res = decide_verified(streams, t0_epoch + t, t, True, cell.failsafe, state, cfg)
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.thread_time() - c0)
+            states[verdict.state] = states.get(verdict.state, 0) + 1
+            if res is not None and res.plan is not None:
+                robot.execute(res.plan)
         # execute one cycle, checking ground-truth contact at 2 ms
         for k in range(int(round(dt / CONTACT_SUBSTEP_S))):
             tau = (k + 1) * CONTACT_SUBSTEP_S
@@ -222,22 +264,36 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", default="", help="comma-separated scenario names")
     ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--sprint-seeds", type=int, default=SPRINT_SEEDS, help="seeds of the extra sprint sweep (<= 1: none)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = ShieldSettings(v_human=V_MAX)
     names = [s for s in args.only.split(",") if s] or list(SCENARIOS)
     results: dict = {}
     wall_all, cpu_all = [], []
+    models: dict = {}
     for name in names:
         results[name] = {}
-        for sets in SET_TYPES:
-            r, wall, cpu = run_episode(name, SCENARIOS[name], sets, args.seed, cfg)
+        for sets, kind in SET_TYPES.items():
+            r, wall, cpu = run_episode(name, SCENARIOS[name], set_model(kind, models), args.seed, cfg)
             results[name][sets] = r
             wall_all += wall
             cpu_all += cpu
             log.info("%-15s %-9s contacts %d  full speed %.2f s  cycles %d (%.2f)  min clearance %.3f m  %s",
                      name, sets, r["contacts_at_speed"], r["time_full_speed_s"], r["cycles_completed"],
                      r["path_progress_cycles"], r["min_truth_clearance_m"], r["states"])
+        results[name][CONTROL] = run_episode(name, SCENARIOS[name], set_model(CONTROL, models), args.seed, cfg)[0]
+        log.info("%-15s %-9s contacts %d  (shield off)", name, CONTROL, results[name][CONTROL]["contacts_at_speed"])
+    if "sprint_2.5" in names and args.sprint_seeds > 1:
+        sweep: dict = {}
+        for sets, kind in SET_TYPES.items():
+            rows = [run_episode("sprint_2.5", SCENARIOS["sprint_2.5"], set_model(kind, models), sd, cfg)[0]
+                    for sd in range(args.sprint_seeds)]
+            sweep[sets] = {"contacts_at_speed": [r["contacts_at_speed"] for r in rows],
+                           "min_truth_clearance_m": [r["min_truth_clearance_m"] for r in rows]}
+            log.info("sprint_2.5 seeds 0..%d %-9s contacts %s  min clearance %s", args.sprint_seeds - 1, sets,
+                     sweep[sets]["contacts_at_speed"], sweep[sets]["min_truth_clearance_m"])
+        results["sprint_2.5_seeds"] = sweep
     w, c = np.array(wall_all) * 1e3, np.array(cpu_all) * 1e3
     results["cycle_ms"] = {"p50": round(float(np.percentile(w, 50)), 3), "p99": round(float(np.percentile(w, 99)), 3),
                            "cpu_p50": round(float(np.percentile(c, 50)), 3), "cpu_p99": round(float(np.percentile(c, 99)), 3),
@@ -249,8 +305,11 @@ def main(argv: list[str] | None = None) -> int:
     results["full_speed_ratio_conformal_over_iso"] = ratio
     results["setup"] = {
         "v_max_mps": V_MAX, "latency_s": LATENCY_S, "camera_hz": 1 / CAM_DT, "cycle_s": cfg.cycle_s,
-        "interval_s": cfg.interval_s, "predictor": "constant_velocity(window=2)",
-        "set_types": {k: (v.name if v else "iso13855") for k, v in SET_TYPES.items()},
+        "interval_s": cfg.interval_s,
+        "set_types": {k: {"predictor": set_model(v, models).name,
+                          "calibration": (c.name if (c := set_model(v, models).calibration) else None)}
+                      for k, v in SET_TYPES.items()},
+        "scenes": {k: v.scene for k, v in SCENARIOS.items()},
         "either_model": cfg.either_model,
         "seed": args.seed, "machine": platform.processor() or platform.machine(), "python": platform.python_version(),
         "commit": git_commit(),

@@ -5,6 +5,7 @@ services/motion/model_config.py (MotionModelConfig); this file is the service's 
 """
 from __future__ import annotations
 
+import importlib.util
 import math
 from typing import Literal
 
@@ -54,8 +55,16 @@ class MotionSettings(BaseSettings):
                                               "went invalid (robot stopped) first")
     max_anchor_age_s: float = Field(1.0, gt=0.0,
                                     description="ISO sets anchored on an older valid pose are invalid (s)")
-    slu: str = Field("", description="SLU_mot scorer 'package.module:factory' (empty: none, always ID)")
-    tau_mot: float = Field(math.inf, description="SLU_mot threshold tau_mot (score <= tau is ID)")
+    slu: str = Field("", description="SLU_mot scorer 'package.module:factory' (empty: none, always ID), e.g. "
+                                     "'services.motion.slu_motion:slu_from_settings'")
+    slu_artefact: str = Field("", description="SLU_mot basis artefact (empty: models/slu_mot.pt); its calibrated "
+                                              "tau is the sibling <stem>_tau.json")
+    tau_mot: float | None = Field(None, description="SLU_mot threshold (score <= tau is ID); empty: the "
+                                                    "scorer's calibrated tau artefact (never hand-set)")
+    hold_last_pose: bool = Field(True, description="DEVIATION from Algorithm 1 line 10 (pipeline.py): a NaN M[0] "
+                                                   "is replaced by the last finite pose of H, cov hold_cov_m2 I, v=0; "
+                                                   "false = the paper's strict NaN")
+    hold_cov_m2: float = Field(1.0, gt=0.0, description="covariance (m^2 per axis) of a held pose in H")
     queue: int = Field(64, ge=1, description="pose3d inbox queue length")
     stats_every_s: float = Field(5.0, gt=0.0, description="log rates and latency this often (s)")
 
@@ -71,8 +80,12 @@ class MotionSettings(BaseSettings):
             raise ValueError(f"track_expire_s={self.track_expire_s} must exceed max_anchor_age_s={self.max_anchor_age_s}")
         if not self.humans:
             raise ValueError("humans must name at least one id or '*'")
-        if self.slu and not math.isfinite(self.tau_mot):
-            raise ValueError(f"slu={self.slu!r} needs a calibrated finite tau_mot (got {self.tau_mot})")
+        if self.slu:
+            mod, _, attr = self.slu.partition(":")
+            if not mod or not attr or importlib.util.find_spec(mod) is None:
+                raise ValueError(f"slu={self.slu!r} is not an importable 'package.module:factory'")
+        if self.tau_mot is not None and not math.isfinite(self.tau_mot):
+            raise ValueError(f"tau_mot={self.tau_mot} must be finite (leave it empty to use the calibrated artefact)")
         return self
 
     @property

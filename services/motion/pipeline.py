@@ -13,6 +13,16 @@ v (K_I flags, initialised to 0), motion buffer M (K_P predicted steps, initialis
 
 M[k] is the prediction for ``tick time + (k + 1) dt``. The class is pure (no I/O, no clock), so it
 can be tested against hand-worked sequences and replayed offline.
+
+DEVIATION from the paper (explicit, configurable, default on: ``hold_last_pose=True``): the paper's
+line 10 appends M[0] even when it is NaN (M ran out after K_P rejected ticks). A NaN row in H makes
+every later f_mot(H) NaN until it has left H (K_I = 50 ticks: the "NaN cascade"), although valid
+poses arrive again. With ``hold_last_pose`` a NaN M[0] is replaced by the last finite pose of H with
+covariance ``hold_cov_m2 * I`` (default 1 m^2: sigma = 1 m, the top of the model's covariance-feature
+range, i.e. "no information") and v_k = 0, which is how the model's training marks a missing frame
+(pose held, covariance inflated, validity 0; training/estimated_inputs.py). v_k = 0 still blocks
+acceptance for N_req ticks exactly as in the paper; only the NaN propagation is removed.
+``hold_last_pose=False`` is the paper's strict variant.
 """
 from __future__ import annotations
 
@@ -60,7 +70,11 @@ class Algorithm1:
         slu: MotionOODScore | None = None,
         tau_mot: float = math.inf,
         num_joints: int = NUM_JOINTS,
+        hold_last_pose: bool = True,
+        hold_cov_m2: float = 1.0,
     ) -> None:
+        if not hold_cov_m2 > 0.0:
+            raise ValueError(f"hold_cov_m2={hold_cov_m2} must be > 0")
         if not 1 <= n_req <= predictor.k_in:
             raise ValueError(f"n_req={n_req} must be in [1, k_in={predictor.k_in}]")
         self.predictor = predictor
@@ -70,6 +84,9 @@ class Algorithm1:
         self.slu = slu
         self.tau_mot = tau_mot
         self.num_joints = num_joints
+        self.hold_last_pose = hold_last_pose  # deviation from line 10, see the module docstring
+        self.hold_cov_m2 = hold_cov_m2
+        self.held = 0  # ticks where a NaN M[0] was replaced by the held pose (deviation counter)
         j = num_joints
         # H as a sliding window: the last `filled` rows are the buffer, oldest first.
         self._h_pose = np.full((self.k_in, j, 3), np.nan)
@@ -110,7 +127,7 @@ class Algorithm1:
         if valid:
             self._append(pose, cov, True)  # line 8
         else:
-            self._append(self.m_mean[0], self.m_cov[0], False)  # line 10
+            self._append(*self._ood_fill(), False)  # line 10 (M[0]; held pose if M[0] is NaN and enabled)
 
         if self._filled < self.k_in:  # line 11: wait until H is full
             return self._result(valid, predicted=False, accepted=False, ood=False, score=None, finite=False)
@@ -137,6 +154,19 @@ class Algorithm1:
         return self._result(valid, predicted=True, accepted=accepted, ood=motion_ood, score=score, finite=finite)
 
     # ------------------------------------------------------------------ helpers
+    def _ood_fill(self) -> tuple[np.ndarray, np.ndarray]:
+        """What line 10 appends: M[0], or (deviation) the last finite pose of H with a large covariance."""
+        m0, c0 = self.m_mean[0], self.m_cov[0]
+        if not self.hold_last_pose or (np.isfinite(m0).all() and np.isfinite(c0).all()):
+            return m0, c0
+        rows = self._h_pose[self.k_in - self._filled:]
+        finite = np.isfinite(rows).all(axis=(1, 2))
+        if not finite.any():  # nothing to hold yet (start-up): the paper's NaN
+            return m0, c0
+        self.held += 1
+        last = rows[np.flatnonzero(finite)[-1]]
+        return last.copy(), np.broadcast_to(self.hold_cov_m2 * np.eye(3), (self.num_joints, 3, 3)).copy()
+
     def _append(self, pose: np.ndarray, cov: np.ndarray, valid: bool) -> None:
         self._h_pose[:-1] = self._h_pose[1:]
         self._h_cov[:-1] = self._h_cov[1:]

@@ -72,6 +72,20 @@ def make_slu(s: MotionSettings) -> MotionOODScore | None:
     return _load_object(s.slu)(s) if s.slu else None  # type: ignore[return-value]
 
 
+def slu_threshold(s: MotionSettings, slu: MotionOODScore | None) -> float:
+    """tau_mot: ``--tau-mot`` if given, else the scorer's calibrated artefact (``slu.tau.tau``); a scorer
+    without either is refused (an uncalibrated threshold must never gate predictions)."""
+    if slu is None:
+        return math.inf
+    if s.tau_mot is not None:
+        return float(s.tau_mot)
+    tau = getattr(getattr(slu, "tau", None), "tau", None)
+    if tau is None or not math.isfinite(float(tau)):
+        raise ValueError(f"SLU scorer {s.slu!r} has no calibrated tau artefact: calibrate it "
+                         "(python -m services.motion.slu_motion calibrate) or give --tau-mot")
+    return float(tau)
+
+
 def make_radius_model(s: MotionSettings, predictor: Predictor) -> RadiusModel | None:
     """Conformal radii from the calibration artefact, refused unless it was made for this predictor:
     with ``model_path`` the artefact's model sha256 must match the file, else its model_id the
@@ -132,6 +146,7 @@ class MotionService:
         self.counters = ctx.counters
         self.predictor = make_predictor(s)
         self.slu = make_slu(s)
+        self.tau_mot = slu_threshold(s, self.slu)
         self.radius_model = make_radius_model(s, self.predictor)
         self.iso = Iso13855Sets(s.v_max, s.k_pred, s.dt, chi2_level=s.meas_chi2_level,
                                 r_min=s.meas_radius_min_m, max_anchor_age_s=s.max_anchor_age_s)
@@ -146,11 +161,13 @@ class MotionService:
         for h in s.humans:
             if h != WILDCARD:
                 self._track(h, now).expires = False
-        self.log.info("start predictor=%s mode=%s humans=%s K_I=%d K_P=%d N_req=%d watchdog=%.0f ms v_max=%.2f",
-                      self.predictor.name, s.mode, s.humans, s.k_in, s.k_pred, s.n_req, 1e3 * s.watchdog_s, s.v_max)
+        self.log.info("start predictor=%s mode=%s humans=%s K_I=%d K_P=%d N_req=%d watchdog=%.0f ms v_max=%.2f "
+                      "slu=%s tau_mot=%.6g hold_last_pose=%s", self.predictor.name, s.mode, s.humans, s.k_in,
+                      s.k_pred, s.n_req, 1e3 * s.watchdog_s, s.v_max, s.slu or "off", self.tau_mot, s.hold_last_pose)
 
     def _track(self, human: str, now: float) -> Track:
-        t = Track(human, Algorithm1(self.predictor, self.s.n_req, slu=self.slu, tau_mot=self.s.tau_mot),
+        t = Track(human, Algorithm1(self.predictor, self.s.n_req, slu=self.slu, tau_mot=self.tau_mot,
+                                      hold_last_pose=self.s.hold_last_pose, hold_cov_m2=self.s.hold_cov_m2),
                   safety_publisher(self.ctx.session, keys.prediction(human)),
                   safety_publisher(self.ctx.session, keys.occupancy(human)),
                   deadline=now + self.s.watchdog_s, last_valid_mono=now)

@@ -130,12 +130,18 @@ def build_slu_scorer(model_path: str | os.PathLike[str] | None = None,
 
 
 def slu_from_settings(settings: Any) -> MotionSluScorer:
-    """Factory for ``MotionSettings.slu``: uses ``settings.model_path`` and ``HRC_MOTION_SLU_ARTEFACT``."""
-    scorer = build_slu_scorer(getattr(settings, "model_path", "") or None,
-                              os.environ.get("HRC_MOTION_SLU_ARTEFACT") or None)
-    if scorer.tau is not None and getattr(settings, "tau_mot", None) != scorer.tau.tau:
-        log.warning("SLU_mot: settings tau_mot=%s, calibrated tau=%.6g (%s); set --tau-mot from the artefact",
-                    getattr(settings, "tau_mot", None), scorer.tau.tau, scorer.tau.calibration)
+    """Factory for ``MotionSettings.slu``: ``settings.model_path`` + ``settings.slu_artefact`` (env
+    ``HRC_MOTION_SLU_ARTEFACT``); the service takes tau_mot from ``scorer.tau`` unless --tau-mot is given."""
+    artefact = getattr(settings, "slu_artefact", "") or os.environ.get("HRC_MOTION_SLU_ARTEFACT") or None
+    scorer = build_slu_scorer(getattr(settings, "model_path", "") or None, artefact)
+    given = getattr(settings, "tau_mot", None)
+    if scorer.tau is None:
+        log.warning("SLU_mot: no calibrated tau artefact next to %s", artefact or DEFAULT_BASIS_PATH)
+    elif given is not None and given != scorer.tau.tau:
+        log.warning("SLU_mot: --tau-mot=%s overrides the calibrated tau=%.6g (%s)", given, scorer.tau.tau,
+                    scorer.tau.calibration)
+    else:
+        log.info("SLU_mot: tau_mot=%.6g from %s (%s)", scorer.tau.tau, scorer.tau.scorer_id, scorer.tau.calibration)
     return scorer
 
 

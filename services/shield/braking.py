@@ -94,25 +94,35 @@ def step_phases(state: PathState, target: float, dur: float, lim: ScalingLimits,
     return phases
 
 
-def sample(state: PathState, phases: list[Phase], t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(s, sdot, sddot) at times t [N] (s after the profile's start); at rest after the last phase."""
-    t = np.asarray(t, dtype=float)
+Knots = tuple[np.ndarray, np.ndarray, np.ndarray]  # phase starts [P+1], states (s, sd, sdd) [P+1, 3], jerks [P+1]
+
+
+def knots(state: PathState, phases: list[Phase]) -> Knots:
+    """The profile's phase start times, path states there and jerks (computed once per plan)."""
     starts, states = [0.0], [state]
     for dur, jerk in phases:
         states.append(advance(states[-1], dur, jerk))
         starts.append(starts[-1] + dur)
-    starts_a = np.asarray(starts)
-    idx = np.clip(np.searchsorted(starts_a, t, side="right") - 1, 0, len(phases))
-    s0 = np.array([x.s for x in states])[idx]
-    v0 = np.array([x.sd for x in states])[idx]
-    a0 = np.array([x.sdd for x in states])[idx]
-    jk = np.array([j for _, j in phases] + [0.0])[idx]
-    tau = t - starts_a[idx]
+    st = np.array([(x.s, x.sd, x.sdd) for x in states])
     if phases:  # past the end: hold the final position at rest
-        end = idx == len(phases)
-        v0 = np.where(end, 0.0, v0)
-        a0 = np.where(end, 0.0, a0)
-    return (s0 + v0 * tau + a0 * tau**2 / 2 + jk * tau**3 / 6, v0 + a0 * tau + jk * tau**2 / 2, a0 + jk * tau)
+        st[-1, 1:] = 0.0
+    return np.asarray(starts), st, np.array([j for _, j in phases] + [0.0])
+
+
+def sample_knots(k: Knots, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s, sdot, sddot) at times t [N] from precomputed :func:`knots`."""
+    starts, st, jk = k
+    t = np.asarray(t, dtype=float)
+    idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(starts) - 1)
+    s0, v0, a0 = st[idx, 0], st[idx, 1], st[idx, 2]
+    j = jk[idx]
+    tau = t - starts[idx]
+    return (s0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6, v0 + a0 * tau + j * tau**2 / 2, a0 + j * tau)
+
+
+def sample(state: PathState, phases: list[Phase], t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s, sdot, sddot) at times t [N] (s after the profile's start); at rest after the last phase."""
+    return sample_knots(knots(state, phases), t)
 
 
 def duration(phases: list[Phase]) -> float:

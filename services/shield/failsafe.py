@@ -27,6 +27,7 @@ from shared.capsules import segment_segment_distance
 from shared.reachability import interval_covers
 
 REPORT_BAND_M = 0.3  # status margin: exact within this distance of the verification margin
+BOUND_EPS_M = 1e-6  # rounding allowance of the broad-phase bounds (m)
 Tube = tuple[np.ndarray, np.ndarray, np.ndarray]  # a [K, N, 3], b [K, N, 3], r [K, N]
 
 
@@ -74,11 +75,13 @@ class Failsafe:
 
     def robot_tubes(self, plans: list[Plan]) -> tuple[Tube, np.ndarray]:
         """Swept link capsules per interval until rest for all plans at once: a, b [C, K, L, 3],
-        r [C, K, L] and the mask [C, K] of real intervals (shorter plans are padded)."""
+        r [C, K, L] and the mask [C, K] of real intervals (shorter plans are padded with their
+        final pose at rest). One path evaluation and one forward-kinematics call for all plans."""
         ends = [self.interval_ends(p.end) for p in plans]
         k = max(len(t) for t in ends) - 1
         t = np.stack([np.concatenate([e, np.full(k + 1 - len(e), e[-1])]) for e in ends])  # [C, K+1]
-        q = np.concatenate([p.joints(ti)[0] for p, ti in zip(plans, t)])  # [C (K+1), dof]
+        s = np.concatenate([p.sample(ti)[0] for p, ti in zip(plans, t)])
+        q = self.path.evaluate(s)[0]  # [C (K+1), dof]
         pts = panda.chain_points(q).reshape(len(plans), k + 1, -1, 3)
         dt = np.diff(t, axis=1)[:, :, None]
         slack = self.alpha * dt**2 / 8.0
@@ -113,91 +116,134 @@ class Failsafe:
         seg = np.concatenate([c[0] for c in parts], axis=1)  # [k, N, 2, 3]
         return seg[:, :, 0], seg[:, :, 1], np.concatenate([c[1] for c in parts], axis=1)
 
-    def clearances(self, robot: Tube, human: Tube, report: bool = False) -> np.ndarray:
-        """Certified per-interval clearance [C, K] of robot tubes [C, K, L] against a human tube [>=K, N].
+    def slice_clearances(self, robot: Tube, human: Tube, starts: np.ndarray, report: np.ndarray | bool = False,
+                         people: list[tuple[int, int | None]] | None = None,
+                         mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Certified clearance [C, K, S] of robot tubes [C, K, L] against the S contiguous slices
+        (a person's set each, starting at column ``starts``) of a human tube [>=K, N].
 
-        A value > margin certifies that every pair of the interval is farther apart than the
-        margin; a value <= margin certifies that some pair is not. Per pair: the broad-phase lower
-        bound |m_r - m_h| - b_r - b_h (midpoints m, bounding-ball radii b) passes it when above the
-        margin; the upper bound |m_r - m_h| - r_r - r_h fails it when at or below; only pairs in
-        between get the exact segment distance. ``report``: also every pair whose lower bound is
-        below both the candidate's smallest upper bound and margin + ``REPORT_BAND_M`` (branch and
-        bound), so a passing candidate reports its exact minimum when that is within the band, a
-        lower bound beyond it. A failing interval reports its failing pairs' smallest upper bound."""
+        A value > margin certifies that every pair of the interval and slice is farther apart than
+        the margin; a value <= margin certifies that some pair is not. Per pair: the broad-phase
+        lower bound |m_r - m_h| - b_r - b_h (midpoints m, bounding-ball radii b) passes it when above
+        the margin; the upper bound |m_r - m_h| - r_r - r_h fails it when at or below; only pairs in
+        between get the exact segment distance, and none in an (interval, slice) that already fails.
+        ``report`` (per candidate, or for all): also every pair whose lower bound is below both the
+        slice's smallest upper bound and margin + ``REPORT_BAND_M`` (branch and bound), so a passing
+        candidate reports its exact minimum when that is within the band, a lower bound beyond it.
+        ``people`` (per person: main slice, alt slice or None) with the real-interval ``mask`` [C, K]:
+        candidates certain to fail from the upper bounds alone (some real interval where every model
+        of some person fails) get no exact distances unless reported: their verdict cannot change.
+        Returns (clearances, doomed [C])."""
         k = robot[2].shape[1]
-        ha, hb, hr = (x[None, :k] for x in human)  # [1, K, N, ...]
+        ha, hb, hr = (x[:k] for x in human)  # [K, N, ...]
         ra, rb, rr = robot
+        m = self.margin_m
+        C, S = ra.shape[0], len(starts)
+        rep = np.broadcast_to(np.asarray(report, dtype=bool), (C,))
         mr, mh = 0.5 * (ra + rb), 0.5 * (ha + hb)
         br = 0.5 * np.linalg.norm(rb - ra, axis=-1) + rr  # [C, K, L]
-        bh = 0.5 * np.linalg.norm(hb - ha, axis=-1) + hr  # [1, K, N]
-        dm = np.linalg.norm(mr[:, :, :, None] - mh[:, :, None], axis=-1)  # [C, K, L, N]
-        lb = dm - br[..., None] - bh[:, :, None]
-        ub = dm - rr[..., None] - hr[:, :, None]
-        fail = ub <= self.margin_m
-        interval_fail = fail.any(axis=(2, 3))  # [C, K]
-        c = lb.copy()
-        need = lb <= self.margin_m
-        if report:
-            cut = np.minimum(ub.min(axis=(1, 2, 3)), self.margin_m + REPORT_BAND_M)
-            need |= lb <= cut[:, None, None, None]
-        idx = np.nonzero(need & ~fail & ~interval_fail[:, :, None, None])
-        if idx[0].size:
-            ci, ki, li, ni = idx
-            d = segment_segment_distance(ra[ci, ki, li], rb[ci, ki, li], ha[0, ki, ni], hb[0, ki, ni])
-            c[idx] = d - rr[ci, ki, li] - hr[0, ki, ni]
-        out = c.min(axis=(2, 3))
-        return np.where(interval_fail, np.where(fail, ub, np.inf).min(axis=(2, 3)), out)
+        bh = 0.5 * np.linalg.norm(hb - ha, axis=-1) + hr  # [K, N]
+        # midpoint distances of every pair [C, K, L, N] through one batched product; the rounding of
+        # |x|^2 + |y|^2 - 2 x.y is covered by BOUND_EPS_M (lower bounds lowered, upper bounds raised)
+        d2 = (mr * mr).sum(-1)[..., None] + (mh * mh).sum(-1)[None, :, None] - 2.0 * np.matmul(mr, np.swapaxes(mh, -1, -2))[...]
+        dm = np.sqrt(np.maximum(d2, 0.0))
+        lb = dm - br[..., None] - bh[None, :, None] - BOUND_EPS_M
+        thr = np.where(rep, m + REPORT_BAND_M, m)[:, None, None, None]  # the report band only where asked
+        sid = np.repeat(np.arange(S), np.diff(np.append(starts, lb.shape[-1])))  # slice of each column
+        close = lb <= thr
+        # pairs that pass on the lower bound alone (beyond thr): their bounds are the values
+        far = np.minimum.reduceat(np.where(close, np.inf, lb).min(axis=2), starts, axis=2)  # [C, K, S]
+        ci, ki, li, ni = np.nonzero(close)
+        si = sid[ni]
+        lb_i = lb[ci, ki, li, ni]
+        ub_i = dm[ci, ki, li, ni] - rr[ci, ki, li] - hr[ki, ni] + BOUND_EPS_M
+        fail_i = ub_i <= m
+        slice_fail = np.zeros((C, k, S), dtype=bool)
+        slice_fail[ci[fail_i], ki[fail_i], si[fail_i]] = True
+        doomed = np.zeros(C, dtype=bool)
+        if people is not None and mask is not None:
+            pf = np.stack([slice_fail[..., a] if b is None else slice_fail[..., a] & slice_fail[..., b]
+                           for a, b in people], axis=-1)
+            doomed = (pf.any(axis=-1) & mask).any(axis=1)
+        need = lb_i <= m
+        if rep.any():  # branch and bound: pairs that may attain the reported candidate's minimum
+            cut = np.full((C, S), m + REPORT_BAND_M)
+            np.minimum.at(cut, (ci, si), ub_i)
+            need |= rep[ci] & (lb_i <= cut[ci, si])
+        need &= ~fail_i & ~slice_fail[ci, ki, si] & (~doomed | rep)[ci]
+        val = np.where(fail_i, ub_i, lb_i)
+        if need.any():
+            e = np.nonzero(need)[0]
+            d = segment_segment_distance(ra[ci[e], ki[e], li[e]], rb[ci[e], ki[e], li[e]], ha[ki[e], ni[e]], hb[ki[e], ni[e]])
+            val[e] = d - rr[ci[e], ki[e], li[e]] - hr[ki[e], ni[e]]
+        out = far.copy()
+        np.minimum.at(out, (ci, ki, si), val)
+        # in a failing slice only failing pairs count (their upper bounds)
+        worst_fail = np.full((C, k, S), np.inf)
+        np.minimum.at(worst_fail, (ci[fail_i], ki[fail_i], si[fail_i]), ub_i[fail_i])
+        return np.where(slice_fail, worst_fail, out), doomed
 
-    def _groups(self, humans: list[TrackedHuman], k: int) -> list[tuple[Tube, Tube | None]] | None:
-        """Human tubes for k intervals: one (all persons) or, with second models, (main, alt) per person."""
-        if not any(h.alt is not None for h in humans):
-            tube = self.human_tube(humans, k)
-            return None if tube is None else [(tube, None)]
-        groups: list[tuple[Tube, Tube | None]] = []
+    def clearances(self, robot: Tube, human: Tube, report: bool = False) -> np.ndarray:
+        """Certified per-interval clearance [C, K] against one human tube (one slice), see
+        :meth:`slice_clearances`."""
+        return self.slice_clearances(robot, human, np.array([0]), report)[0][:, :, 0]
+
+    def _human_slices(self, humans: list[TrackedHuman], k: int) -> tuple[Tube, np.ndarray, list[tuple[int, int | None]]] | None:
+        """All persons' tubes (main and, where given, second model) side by side: the tube, slice
+        starts, and per person (main slice, alt slice or None). None when a person has no valid set."""
+        tubes: list[Tube] = []
+        people: list[tuple[int, int | None]] = []
         for h in humans:
             main = self.human_tube([h], k)
             alt = None if h.alt is None else self.human_tube([TrackedHuman(h.alt, h.age, h.v)], k)
-            if main is None and alt is None:
+            if main is None:
+                main, alt = alt, None
+            if main is None:
                 return None
-            groups.append((main, alt) if main is not None else (alt, None))  # type: ignore[arg-type]
-        return groups
+            people.append((len(tubes), None if alt is None else len(tubes) + 1))
+            tubes += [main] if alt is None else [main, alt]
+        starts = np.cumsum([0] + [t[2].shape[1] for t in tubes[:-1]])
+        tube = tuple(np.concatenate([t[i] for t in tubes], axis=1) for i in range(3))
+        return tube, starts, people  # type: ignore[return-value]
 
-    def _verify(self, plans: list[Plan], groups: list[tuple[Tube, Tube | None]], report: bool) -> tuple[np.ndarray, np.ndarray]:
-        """(passed [C], smallest certified clearance [C]) of moving plans, in one batch."""
+    def _verify(self, plans: list[Plan], humans: list[TrackedHuman], report_first: bool) -> tuple[np.ndarray, np.ndarray] | None:
+        """(passed [C], smallest certified clearance [C]) of moving plans, in one batch: every
+        candidate, interval, person and model in one array pass. Candidates already certain to fail
+        (some real interval where every model of some person certainly fails) get no exact
+        distances: their verdict cannot change. None when some person has no valid set."""
         robot, mask = self.robot_tubes(plans)
-        worst = np.full(mask.shape, np.inf)
-        for main, alt in groups:
-            c = self.clearances(robot, main, report)
-            if alt is not None:
-                c = np.maximum(c, self.clearances(robot, alt, report))
-            worst = np.minimum(worst, c)
-        worst = np.where(mask, worst, np.inf)
-        return (worst > self.margin_m).all(axis=1), worst.min(axis=1)
+        hs = self._human_slices(humans, mask.shape[1])
+        if hs is None:
+            return None
+        tube, starts, people = hs
+        report = np.zeros(len(plans), dtype=bool)
+        report[0] = report_first
+        c, doomed = self.slice_clearances(robot, tube, starts, report, people, mask)
+        per = np.stack([c[..., a] if b is None else np.maximum(c[..., a], c[..., b]) for a, b in people], axis=-1)
+        worst = np.where(mask, per.min(axis=-1), np.inf)
+        return (worst > self.margin_m).all(axis=1) & ~doomed, worst.min(axis=1)
 
     def cycle(self, state: PathState, humans: list[TrackedHuman], max_level: float = 1.0) -> CycleResult:
         """Fastest verified candidate with level <= max_level (or none).
 
-        The fastest candidate is verified alone first (usually enough when people are far), with
-        its exact margin for the status; the slower ones in one batch only if it fails. A person with a second model (``alt``) is missed if the robot
-        misses *either* model in an interval (SaRA's rule for several human models): the person is
-        inside both sets unless one of them fails, so a miss fails only with P(outside A) +
-        P(outside B)."""
+        All candidates are verified in one batch (fixed cost per cycle, no second pass when the
+        fastest fails), with the fastest one's exact margin for the status. A person with a second
+        model (``alt``) is missed if the robot misses *either* model in an interval (SaRA's rule for
+        several human models): the person is inside both sets unless one of them fails, so a miss
+        fails only with P(outside A) + P(outside B)."""
         plans = [self.candidate(state, lv) for lv in self.levels if lv <= max_level + 1e-12]
         moving = [p for p in plans if p.end > 0.0]
         if not moving or plans[0].end <= 0.0:  # at rest and staying: nothing can be hit by motion
             return CycleResult(plans[0], plans[0].target, None, 1)
-        k_max = max(len(self.interval_ends(p.end)) - 1 for p in moving)
-        groups = self._groups(humans, k_max)
-        if groups is None:
+        if not humans:
+            return CycleResult(moving[0], moving[0].target, None, 1)
+        out = self._verify(moving, humans, True)
+        if out is None:
             return CycleResult(None, 0.0, None, 0)
-        first = self._verify(moving[:1], groups, True)
-        clearance = float(first[1][0]) if np.isfinite(first[1][0]) else None
-        if first[0][0]:
-            return CycleResult(moving[0], moving[0].target, clearance, 1)
-        if len(moving) > 1:
-            rest = self._verify(moving[1:], groups, False)
-            for i in np.nonzero(rest[0])[0][:1]:
-                return CycleResult(moving[1 + i], moving[1 + i].target, clearance, len(moving))
+        passed, worst = out
+        clearance = float(worst[0]) if np.isfinite(worst[0]) else None
+        for i in np.nonzero(passed)[0][:1]:
+            return CycleResult(moving[i], moving[i].target, clearance, len(moving))
         at_rest = [p for p in plans if p.end <= 0.0]
         if at_rest:  # already at rest: the standstill candidate is verified by definition
             return CycleResult(at_rest[0], 0.0, clearance, len(plans))

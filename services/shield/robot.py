@@ -14,11 +14,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
 
-from services.shield.braking import PathState, Phase, duration, sample
+from services.shield.braking import Knots, PathState, Phase, duration, knots, sample_knots
 from services.shield.trajectory import NominalPath
 
 
@@ -31,17 +32,26 @@ class Plan:
     phases: list[Phase]
     target: float  # path velocity the first cycle steers to (the speed override)
 
-    @property
+    @cached_property
     def end(self) -> float:
         return duration(self.phases)
 
+    @cached_property
+    def knots(self) -> Knots:
+        """Phase starts and states, computed once (plans are sampled every cycle)."""
+        return knots(self.start, self.phases)
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, sdot, sddot) at plan times t [N]."""
+        return sample_knots(self.knots, t)
+
     def state(self, t: float) -> PathState:
-        s, sd, sdd = sample(self.start, self.phases, np.array([t]))
+        s, sd, sdd = self.sample(np.array([t]))
         return PathState(float(s[0]), float(sd[0]), float(sdd[0]))
 
     def joints(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """q [N, dof] and qdot [N, dof] at plan times t [N]."""
-        s, sd, _ = sample(self.start, self.phases, t)
+        s, sd, _ = self.sample(t)
         q, dq, _, _ = self.path.evaluate(s)
         return q, dq * sd[:, None]
 

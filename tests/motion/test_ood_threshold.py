@@ -43,3 +43,27 @@ def test_artefact_round_trip_and_nan_is_ood(tmp_path) -> None:  # type: ignore[n
     back = OodThreshold.load(path)
     assert back == thr
     assert back.is_ood(float("nan")) and back.is_ood(thr.tau + 1e-9) and not back.is_ood(thr.tau)
+
+
+def test_service_takes_tau_mot_from_the_scorer_artefact() -> None:
+    """--slu without --tau-mot: the calibrated tau of the scorer; an explicit tau overrides; a scorer
+    without a calibrated tau is refused (never an uncalibrated gate)."""
+    import math
+    from types import SimpleNamespace
+
+    import pytest
+    from pydantic import ValidationError
+
+    from services.motion.config import MotionSettings
+    from services.motion.service import slu_threshold
+
+    spec = "services.motion.slu_motion:slu_from_settings"
+    calibrated = SimpleNamespace(tau=SimpleNamespace(tau=12.5))
+    assert slu_threshold(MotionSettings(slu=spec), calibrated) == 12.5
+    assert slu_threshold(MotionSettings(slu=spec, tau_mot=3.0), calibrated) == 3.0
+    assert slu_threshold(MotionSettings(), None) == math.inf
+    with pytest.raises(ValueError, match="calibrated tau"):
+        slu_threshold(MotionSettings(slu=spec), SimpleNamespace(tau=None))
+    for bad in ({"slu": "no_such_module_xyz:f"}, {"slu": spec, "tau_mot": math.inf}):
+        with pytest.raises(ValidationError):
+            MotionSettings(**bad)

@@ -59,7 +59,8 @@ def test_hand_worked_sequence():
         slu_inputs.append(poses.copy())
         return score["s"]
 
-    alg = Algorithm1(pred, n_req=2, slu=slu, tau_mot=1.0, num_joints=1)
+    alg = Algorithm1(pred, n_req=2, slu=slu, tau_mot=1.0, num_joints=1,
+                     hold_last_pose=False)  # the paper's strict line 10 (hand-worked)
     assert list(alg.v) == [0, 0, 0] and np.isnan(alg.m_mean).all() and alg.h_len == 0  # line 1
 
     # (input x or None=OOD, slu score, expected H x, expected v, expected M x, predicted, accepted)
@@ -127,7 +128,7 @@ def test_non_finite_or_refused_prediction_is_not_accepted():
 
 
 def test_n_req_one_accepts_right_after_one_valid_pose():
-    alg = Algorithm1(TagPredictor(), n_req=1, num_joints=1)
+    alg = Algorithm1(TagPredictor(), n_req=1, num_joints=1, hold_last_pose=False)  # strict line 10
     for x in (1, 2):
         alg.step(pose(x), COV, True)
     res = alg.step(None, None, False)
@@ -158,6 +159,6 @@ def test_with_constant_velocity_on_linear_motion():
 def test_rejects_bad_configuration():
     with pytest.raises(ValueError):
         Algorithm1(TagPredictor(), n_req=4, num_joints=1)
-    alg = Algorithm1(TagPredictor(), n_req=1, num_joints=1)
+    alg = Algorithm1(TagPredictor(), n_req=1, num_joints=1, hold_last_pose=False)  # strict line 10
     with pytest.raises(ValueError):
         alg.step(np.zeros((2, 3)), np.zeros((2, 3, 3)), True)

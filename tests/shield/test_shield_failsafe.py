@@ -53,9 +53,37 @@ def test_certified_clearance_agrees_with_exact_distances(x):
             assert got[c][mask[c]].min() == pytest.approx(exact[c][mask[c]].min(), abs=1e-9)
 
 
+@pytest.mark.parametrize("x", [0.5, 0.8, 1.1, 1.4, 2.0])
+@pytest.mark.parametrize("alt_r", [None, 0.005, 0.6])
+def test_cycle_choice_agrees_with_exact_distances(x, alt_r):
+    """Oracle for the batched cycle (early exit of doomed candidates, either-model rule): the chosen
+    candidate is the first whose every real interval has exact clearance > margin to at least one
+    model of the person."""
+    h = human(x)
+    if alt_r is not None:
+        alt = HumanSet.from_occupancy(person_occupancy(x - 0.2, stamp=time.time(), r_meas=alt_r))
+        h = TrackedHuman(h.set, h.age, h.v, alt=alt)
+    state = PathState(1.0, 0.7, 0.5)
+    plans = [FS.candidate(state, lv) for lv in FS.levels]
+    (ra, rb, rr), mask = FS.robot_tubes(plans)
+
+    def exact(hs):
+        ha, hb, hr = FS.human_tube([TrackedHuman(hs, h.age, h.v)], mask.shape[1])
+        d = segment_segment_distance(ra[:, :, :, None], rb[:, :, :, None], ha[None, :, None], hb[None, :, None])
+        return (d - rr[..., None] - hr[None, :, None]).min(axis=(2, 3))
+
+    c = exact(h.set) if h.alt is None else np.maximum(exact(h.set), exact(h.alt))
+    ok = np.where(mask, c > FS.margin_m, True).all(axis=1)
+    r = FS.cycle(state, [h])
+    want = [lv for lv, o in zip(FS.levels, ok) if o]
+    assert (r.plan is not None) == bool(want)
+    if want:
+        assert r.level == want[0]
+
+
 def test_fastest_verified_candidate_wins():
     far = FS.cycle(MOVING, [human(3.5)])
-    assert far.plan is not None and far.level == 1.0 and far.checked == 1
+    assert far.plan is not None and far.level == 1.0 and far.checked == len(FS.levels)  # one batch
     near = FS.cycle(MOVING, [human(0.5)])
     assert near.plan is None and near.level == 0.0  # nothing verified: keep the last plan
     # at half speed, distances where speeding up fails but holding or slowing (shorter braking)

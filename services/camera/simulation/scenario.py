@@ -132,6 +132,15 @@ SCENARIOS: dict[str, Scenario] = {
             description="run towards the robot at 2.5 m/s (exceeds the ISO walking speed; joints capped at 3 m/s)",
         ),
         Scenario(
+            "sprint_reach_2p5",
+            (HumanScript(start_distance=4.0, phases=(
+                stand(1.0), walk(0.6, 2.5), reach((0.30, 0.0, 0.55), 2.5), hold(0.6), retract(2.0), stand(1.0),
+            )),),
+            speed_cap_mps=3.0,
+            description="run at 2.5 m/s to 0.6 m from the robot and reach at 2.5 m/s peak wrist speed into "
+                        "its pick-and-place path (the ready pose in front); exceeds a 2.0 m/s speed bound",
+        ),
+        Scenario(
             "two_person",
             (
                 _APPROACH_REACH,

@@ -123,10 +123,9 @@ def profile(name: str) -> ProfileConfig:
     if name == "literature":
         return ProfileConfig(
             name="literature",
-            # embed_norm=False: the per-token LayerNorm after the embedding discards motion
-            # amplitude; A/B on this CPU, 400 steps: S11 val MPJPE 40.4 vs 43.4 mm. The shipped
-            # deployment model (trained first) keeps the LayerNorm.
-            model=MotionModelConfig(num_joints=22, canonicalize=False, embed_norm=False),
+            # The shipped models keep embed_norm=True. A/B on this CPU (400 steps, literature):
+            # embed_norm=False gave S11 val MPJPE 40.4 vs 43.4 mm; not yet trained in full.
+            model=MotionModelConfig(num_joints=22, canonicalize=False),
             augment=AugmentConfig(time_reversal_p=0.5),
             stages=_stages(False, stage1_steps=9000, stage1_minutes=36.0, tail_minutes=(4.0, 5.0)),
             final_stage=3,

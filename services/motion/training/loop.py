@@ -97,10 +97,14 @@ def prepare(
 
 
 @torch.no_grad()
-def evaluate(model: DCTFormer, windows: torch.Tensor, batch: int = 1024) -> dict[str, float]:
-    """Validation MPJPE (mm, 10 frames, GT inputs) and NLL (nats, m)."""
+def evaluate(
+    model: DCTFormer, windows: torch.Tensor, est_fraction: float = 0.0, batch: int = 1024
+) -> dict[str, float]:
+    """Validation MPJPE (mm, 10 frames) and NLL (nats, m) on GT inputs; with ``est_fraction``
+    > 0 also ``nll_mixed``: NLL under the stage's input mix (fixed seed), which stage 4 selects on
+    (GT-input NLL alone would always prefer the stage-3 model)."""
     model.eval()
-    err, nll, n = 0.0, 0.0, 0
+    err, nll, nll_mixed, n = 0.0, 0.0, 0.0, 0
     gen = torch.Generator().manual_seed(0)
     for i in range(0, windows.shape[0], batch):
         w = windows[i : i + batch]
@@ -108,9 +112,16 @@ def evaluate(model: DCTFormer, windows: torch.Tensor, batch: int = 1024) -> dict
         mean, chol = model(obs, feats)
         err += float(torch.linalg.vector_norm(mean - tgt, dim=-1).mean()) * w.shape[0]
         nll += float(losses.nll(tgt, mean, chol)) * w.shape[0]
+        if est_fraction > 0:
+            obs, feats, tgt, _ = prepare(model, w, est_fraction, gen)
+            mean, chol = model(obs, feats)
+            nll_mixed += float(losses.nll(tgt, mean, chol)) * w.shape[0]
         n += w.shape[0]
     model.train()
-    return {"mpjpe_mm": 1000.0 * err / n, "nll": nll / n}
+    out = {"mpjpe_mm": 1000.0 * err / n, "nll": nll / n}
+    if est_fraction > 0:
+        out["nll_mixed"] = nll_mixed / n
+    return out
 
 
 @torch.no_grad()
@@ -237,8 +248,9 @@ def run_stage(
     elif st.init_head_from_errors:
         init_head_from_errors(model, torch.from_numpy(sample_batch(train, prof, 4096, rng)))
     start_metrics = None
+    nll_key = "nll_mixed" if st.estimated_input_fraction > 0 else "nll"
     if ref_mpjpe is None:
-        start_metrics = evaluate(model, valid)
+        start_metrics = evaluate(model, valid, st.estimated_input_fraction)
         ref_mpjpe = start_metrics["mpjpe_mm"]
         log.info("start validation %s", start_metrics)
 
@@ -259,7 +271,7 @@ def run_stage(
     if start_metrics is not None and st.select_by == "nll":
         # The starting point is a valid fallback: best.pt exists even if no step meets the
         # MPJPE constraint (then the stage leaves the model as it received it).
-        best = {"score": start_metrics["nll"], "step": 0, **start_metrics}
+        best = {"score": start_metrics[nll_key], "step": 0, **start_metrics}
         save(out / "best.pt")
 
     def progress() -> float:
@@ -283,9 +295,9 @@ def run_stage(
             bar.set_postfix(refresh=False, loss=f"{float(loss):.4f}", **{k: f"{v:.4f}" for k, v in parts.items()})
             done = progress() >= 1.0
             if step % st.eval_every == 0 or done:
-                metrics = evaluate(model, valid)
+                metrics = evaluate(model, valid, st.estimated_input_fraction)
                 ok = metrics["mpjpe_mm"] <= ref_mpjpe * (1 + st.max_mpjpe_increase)
-                score = metrics["mpjpe_mm"] if st.select_by == "mpjpe" else metrics["nll"]
+                score = metrics["mpjpe_mm"] if st.select_by == "mpjpe" else metrics[nll_key]
                 if score < best["score"] and (st.select_by == "mpjpe" or ok):
                     best = {"score": score, "step": step, **metrics}
                     save(out / "best.pt")
