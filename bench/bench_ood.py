@@ -41,6 +41,7 @@ from services.motion.slu_motion import (
     build_slu_scorer,
     calibrate,
     estimated_inputs,
+    heldout_training_windows,
     sample_windows,
 )
 
@@ -164,8 +165,11 @@ def main() -> None:
             out["mahalanobis"].append(np.einsum("bi,ij,bj->b", d, prec, d))
         return {k: np.concatenate(v) for k, v in out.items()}
 
+    # Alternative calibration pool (task: exchangeability): training-subject windows outside the GGN subsample.
+    train_cal = estimated_inputs(heldout_training_windows(args.n_cal, 31, basis.hyper["n_ggn"], basis.hyper["seed"],
+                                                          k_in), 31)
     t0 = time.perf_counter()
-    scores = {name: all_scores(x) for name, x in [("cal", cal)] + list(sets.items())}
+    scores = {name: all_scores(x) for name, x in [("cal", cal), ("cal_train", train_cal)] + list(sets.items())}
     score_s = time.perf_counter() - t0
 
     # ---------------------------------------------------------------- latency (one window, one thread)
@@ -207,6 +211,19 @@ def main() -> None:
             r["latency_ms_p50"] = lat[det]["p50"]
             r["latency_ms_p99"] = lat[det]["p99"]
         res[det] = r
+    cal_variants = {"s11 (shipped)": scores["cal"]["slu_mot"], "training subjects, outside the GGN subsample":
+                    scores["cal_train"]["slu_mot"],
+                    "mix s11 + training subjects": np.concatenate([scores["cal"]["slu_mot"], scores["cal_train"]["slu_mot"]])}
+    res["slu_mot_calibration_sets"] = {
+        name: {"tau": conformal_quantile(v, EPS_OOD), "n_cal": int(v.size),
+               "false_alarm_rate_s5": float((scores["id"]["slu_mot"] > conformal_quantile(v, EPS_OOD)).mean()),
+               "exceedance_on_s11": float((scores["cal"]["slu_mot"] > conformal_quantile(v, EPS_OOD)).mean())}
+        for name, v in cal_variants.items()}
+    res["slu_mot_calibration_sets"]["assumptions"] = (  # type: ignore[index]
+        "s11: S5 windows exchangeable with windows of another held-out subject (S11, f_mot's validation subject); "
+        "training subjects: exchangeable with windows of subjects f_mot was trained on (scores biased low: "
+        "the model fits them); mix: S5 exchangeable with the pooled subject population. Chosen a priori: s11; "
+        "the S5 figures are reported, never used to choose.")
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
     res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
     res["slu_mot"]["negative_score_fraction_id"] = float((scores["id"]["slu_mot"] < 0).mean())  # type: ignore[index]
@@ -248,6 +265,9 @@ def main() -> None:
     print(f"sketched vs dense Pearson {res['sketch_vs_dense_pearson']:.4f} (residual {res['residual_vs_dense_pearson']:.4f}); "
           f"basis p={b['p']} k={b['k']} kept={b['k_kept']} s={b['s']} n={b['n_ggn']} built in {b['build_seconds']} s, "  # type: ignore[index]
           f"peak RSS {b['peak_rss_mb_during_build']} MB; U_S {b['memory_mb_u_s']:.1f} MB")  # type: ignore[index]
+    for name, r in res["slu_mot_calibration_sets"].items():  # type: ignore[union-attr]
+        if isinstance(r, dict):
+            print(f"SLU_mot tau from {name:45s}: tau {r['tau']:.4g}, false alarms on S5 {r['false_alarm_rate_s5']:.3f}")
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
     print(f"wrote {args.out}")
 

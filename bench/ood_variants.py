@@ -36,11 +36,28 @@ def embed_reduction(core, extra: tuple[str, ...]) -> ModuleReduction:
                            name="readout+" + "+".join(extra))
 
 
+def cov_head_reduction(core) -> ModuleReduction:
+    """A different reduced output: log predicted variances (x, y, z) of head + wrists at the reduced step,
+    linearised over the covariance head's parameters (its input is the detached trunk features plus
+    displacement and speed cues)."""
+    wp = WorldPredictor(core.eval()).eval()
+    st = reduced_step(core.k_pred)
+    sel = list(MotionReducedModel(core, script=False).joints)
+    names = ["core." + n for n, _ in core.named_parameters() if n.startswith(("head_token", "head_mlp"))]
+
+    def select(out):
+        var = torch.diagonal(out[1][:, st, sel], dim1=-2, dim2=-1)
+        return torch.log(var).flatten(1).float()
+
+    return ModuleReduction(wp, select, 3 * len(sel), names, name="cov_head_logvar")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=600, help="GGN windows")
     ap.add_argument("--n-eval", type=int, default=400, help="S11 ID and shuffled windows each")
     ap.add_argument("--k", type=int, default=100)
+    ap.add_argument("--variants", default="readout,readout+vel_embed,readout+vel+pose_embed,cov_head")
     args = ap.parse_args()
     torch.set_num_threads(1)
     core = load_model(DEFAULT_MODEL_PATH)
@@ -52,7 +69,9 @@ def main() -> None:
     res: dict[str, dict[str, float]] = {}
     variants = {"readout": MotionReducedModel(core), "readout+vel_embed": embed_reduction(core, ("vel_embed.weight", "vel_embed.bias")),
                 "readout+vel+pose_embed": embed_reduction(core, ("vel_embed.weight", "vel_embed.bias",
-                                                                 "embed.0.weight", "embed.0.bias"))}
+                                                                 "embed.0.weight", "embed.0.bias")),
+                "cov_head": cov_head_reduction(core)}
+    variants = {k: v for k, v in variants.items() if k in args.variants.split(",")}
     for name, rm in variants.items():
         t0 = time.perf_counter()
         basis = build_basis(rm, batches_of(rm, ggn, 200), k=args.k, s=None, seed=0, progress=False)
@@ -74,7 +93,8 @@ def main() -> None:
         print(name, res[name], flush=True)
     res["setup"] = {"ggn": f"{GGN_SUBJECTS} n={args.n}", "eval": f"{CAL_SUBJECTS} n={args.n_eval} ID + shuffled",
                     "k": args.k, "sketch": "identity (dense)", "note": "tuning set: S11 only, never S5"}
-    OUT.write_text(json.dumps(res, indent=2) + "\n")
+    old = json.loads(OUT.read_text()) if OUT.is_file() else {}
+    OUT.write_text(json.dumps({**old, **res}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -49,6 +49,18 @@ def sample_windows(subjects: tuple[str, ...], n: int, seed: int, length: int = 5
     return bank.gather(idx)
 
 
+def heldout_training_windows(n: int, seed: int, n_ggn: int, ggn_seed: int, length: int = 50,
+                             data_dir: str | None = None) -> np.ndarray:
+    """n windows of the GGN subjects (f_mot's training subjects) outside the GGN subsample drawn by
+    ``sample_windows(GGN_SUBJECTS, n_ggn, ggn_seed)``: disjoint from the basis data, but seen by f_mot's
+    training (an alternative calibration set; bench_ood reports it beside the S11 one)."""
+    bank = WindowBank(load_sequences(GGN_SUBJECTS, "deployment", data_dir=data_dir), length)
+    used = np.random.default_rng(ggn_seed).choice(len(bank), size=min(n_ggn, len(bank)), replace=False)
+    free = np.setdiff1d(np.arange(len(bank)), used)
+    idx = np.sort(np.random.default_rng(seed).choice(free, size=min(n, free.size), replace=False))
+    return bank.gather(idx)
+
+
 def estimated_inputs(obs: np.ndarray, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """GT windows -> (noisy poses, covs, valid = 1) as the live chain delivers them (Algorithm 1 H)."""
     gen = torch.Generator().manual_seed(seed)
