@@ -91,7 +91,9 @@ services:
     environment:
       <<: *env
       HRC_ZENOH_USER: motion
-      HRC_MOTION_V_MAX: "1.6"
+      HRC_MOTION_V_MAX: "2.0"            # 1.6 reproduces the paper; 2.0 is the deployment default
+      HRC_MOTION_PREDICTOR: learned      # or constant_velocity (then HRC_MOTION_MODE: iso13855)
+      HRC_MOTION_MODE: conformal
 
   shield:
     <<: *service

@@ -87,6 +87,7 @@ def main() -> None:
         t1 = time.perf_counter()
         a, b = scores(idx), scores(shf)
         t_score = (time.perf_counter() - t1) / (2 * args.n_eval)
+        name = f"{name}_k{args.k}"
         res[name] = {"p": basis.p, "auroc_shuffled_s11": auroc(a[0], b[0]),
                      "auroc_shuffled_s11_normalised": auroc(a[1], b[1]), "auroc_shuffled_s11_jac_norm": auroc(a[2], b[2]),
                      "build_s": round(t_build, 1), "score_ms_per_window_offline": round(1e3 * t_score, 2)}

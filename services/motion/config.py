@@ -7,13 +7,18 @@ from __future__ import annotations
 
 import importlib.util
 import math
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from shared.config import CsvList
-from shared.reachability import ISO13855_WALKING_SPEED
+
+_MODELS = Path(__file__).resolve().parents[2] / "models"
+DEFAULT_MODEL = _MODELS / "motion_deployment_j13.pt"
+DEFAULT_CALIBRATION = _MODELS / "calibration_motion_deployment_j13_maxscore_eps0.01.json"
+from shared.reachability import DEPLOYMENT_SPEED
 
 
 class MotionSettings(BaseSettings):
@@ -33,13 +38,17 @@ class MotionSettings(BaseSettings):
     n_req: int = Field(3, ge=1, description="N_req: consecutive valid poses needed to accept a prediction")
     watchdog_periods: float = Field(1.5, ge=1.05, le=10.0,
                                     description="no pose3d for this many periods = OOD tick (then every period)")
-    v_max: float = Field(ISO13855_WALKING_SPEED, gt=0.0,
-                         description="human speed bound (m/s): 1.6 paper (ISO 13855), 2.0 deployment")
-    mode: Literal["iso13855", "conformal"] = Field("iso13855", description="occupancy set construction")
-    predictor: str = Field("constant_velocity",
-                           description="'constant_velocity', 'learned' or 'package.module:factory'")
-    model_path: str = Field("", description="learned predictor checkpoint (empty: its default)")
-    calibration_path: str = Field("", description="conformal calibration artefact (mode=conformal)")
+    v_max: float = Field(DEPLOYMENT_SPEED, gt=0.0,
+                         description="human speed bound (m/s): 2.0 deployment default (hand/arm speed); "
+                                     "1.6 (ISO 13855 walking) reproduces the paper's tables")
+    mode: Literal["iso13855", "conformal"] = Field("conformal", description="occupancy set construction")
+    predictor: str = Field("learned",
+                           description="'learned' (models/motion_deployment_j13.pt), 'constant_velocity' "
+                                       "or 'package.module:factory'")
+    model_path: str = Field(str(DEFAULT_MODEL), description="learned predictor checkpoint")
+    calibration_path: str = Field(str(DEFAULT_CALIBRATION),
+                                  description="conformal calibration artefact (mode=conformal); the default is "
+                                              "the joint (max-score) calibration at eps 0.01 of the shipped model")
     cv_window: int = Field(2, ge=2, description="constant velocity: poses in the least-squares window")
     cv_accel_psd: float = Field(0.5, ge=0.0,
                                 description="constant velocity: white-acceleration PSD q (m^2/s^3)")

@@ -92,9 +92,11 @@ def make_radius_model(s: MotionSettings, predictor: Predictor) -> RadiusModel | 
     predictor's name (a mis-calibrated set must never be published)."""
     if s.mode != "conformal":
         return None
-    model = ArtefactRadii(s.calibration_path, s.model_path or None)
+    # The file-hash check applies to the learned model's file; any other predictor must match by name.
+    model_file = s.model_path if s.predictor == "learned" and s.model_path else None
+    model = ArtefactRadii(s.calibration_path, model_file)
     art = model.artefact
-    if not s.model_path and art.model_id != predictor.name:
+    if model_file is None and art.model_id != predictor.name:
         raise ValueError(f"calibration {model.calibration_id} is for model {art.model_id!r}, the predictor is "
                          f"{predictor.name!r}: recalibrate, or give --model-path to check by file hash")
     k = art.alpha_array().shape[0]
