@@ -163,7 +163,10 @@ def main() -> None:
             out["cov_trace"].append(torch.diagonal(sig[:, step, sel], dim1=-2, dim2=-1).sum((1, 2)).double().numpy())
             d = rm.readout_features(batch[0]).double().numpy() - mu
             out["mahalanobis"].append(np.einsum("bi,ij,bj->b", d, prec, d))
-        return {k: np.concatenate(v) for k, v in out.items()}
+        res_ = {k: np.concatenate(v) for k, v in out.items()}
+        # extra row: per-sample normalised paper score (fraction of ||J||^2 outside the data subspace)
+        res_["slu_mot_normalised"] = res_["slu_mot"] / np.maximum(res_["jac_norm"], 1e-30)
+        return res_
 
     # Alternative calibration pool (task: exchangeability): training-subject windows outside the GGN subsample.
     train_cal = estimated_inputs(heldout_training_windows(args.n_cal, 31, basis.hyper["n_ggn"], basis.hyper["seed"],

@@ -4,8 +4,10 @@ time-shuffled windows? Offline exploration for bench_ood's extra rows (writes be
 Variants (all the local-ensemble projection score ||J||^2 - ||J U||^2, dense U from identity-sketch
 Lanczos over the same S1/S6-S9 GGN windows): readout parameters (the shipped SLU_mot), readout +
 velocity/pose embeddings (generic torch.func path, slower), and the per-sample normalised score
-(||J||^2 - ||J U||^2) / ||J||^2 (fraction of the Jacobian outside the data-constrained subspace).
-``python -m bench.ood_variants [--n 600 --k 100]``.
+(||J||^2 - ||J U||^2) / ||J||^2 (fraction of the Jacobian outside the data-constrained subspace), and
+a different reduced output (log predicted variances, covariance-head parameters). Rows are keyed
+``<variant>_k<k>`` (rows without the suffix: k = 100); results merge into the json.
+``python -m bench.ood_variants [--variants readout --n 600 --k 100]``.
 """
 from __future__ import annotations
 
@@ -88,7 +90,7 @@ def main() -> None:
         a, b = scores(idx), scores(shf)
         t_score = (time.perf_counter() - t1) / (2 * args.n_eval)
         name = f"{name}_k{args.k}"
-        res[name] = {"p": basis.p, "auroc_shuffled_s11": auroc(a[0], b[0]),
+        res[name] = {"p": basis.p, "k": args.k, "auroc_shuffled_s11": auroc(a[0], b[0]),
                      "auroc_shuffled_s11_normalised": auroc(a[1], b[1]), "auroc_shuffled_s11_jac_norm": auroc(a[2], b[2]),
                      "build_s": round(t_build, 1), "score_ms_per_window_offline": round(1e3 * t_score, 2)}
         print(name, res[name], flush=True)

@@ -59,3 +59,8 @@ ALL_ALIVE = f"{ROOT}/alive/**"
 def chunk(key: str, index: int) -> str:
     """The ``index``-th '/'-chunk of a concrete key (e.g. the human id of an occupancy key)."""
     return str(key).split("/")[index]
+
+
+# Occupancy.flags value: the motion service produced this tick without any pose3d (its watchdog
+# fired: camera/pose2d silent or cut off). A consumer treats it as missing data (the shield stops).
+INPUT_MISSING = "input_missing"

@@ -64,8 +64,9 @@ class MotionSettings(BaseSettings):
                                               "went invalid (robot stopped) first")
     max_anchor_age_s: float = Field(1.0, gt=0.0,
                                     description="ISO sets anchored on an older valid pose are invalid (s)")
-    slu: str = Field("", description="SLU_mot scorer 'package.module:factory' (empty: none, always ID), e.g. "
-                                     "'services.motion.slu_motion:slu_from_settings'")
+    slu: str = Field("services.motion.slu_motion:slu_from_settings",
+                     description="SLU_mot scorer 'package.module:factory' (Algorithm 1 line 14, every tick); "
+                                 "empty: none, every input counts as in distribution")
     slu_artefact: str = Field("", description="SLU_mot basis artefact (empty: models/slu_mot.pt); its calibrated "
                                               "tau is the sibling <stem>_tau.json")
     tau_mot: float | None = Field(None, description="SLU_mot threshold (score <= tau is ID); empty: the "

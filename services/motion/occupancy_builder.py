@@ -57,7 +57,8 @@ class BuiltSets:
 
 def predicted_sets(iso: SphereSets, means: np.ndarray, covs: np.ndarray, model: RadiusModel,
                    m_age: int = 0) -> BuiltSets:
-    """Conformal mode: steps 1..K_P from M where M and its radii are finite, else the ISO step.
+    """Conformal mode: steps 1..K_P from M where M and its radii are finite, else the ISO step; each
+    joint and step takes the ISO ball instead where that is the smaller one.
 
     After ``m_age`` shifts, slot k of M is the prediction made m_age ticks ago for horizon index
     k + m_age, so its radius uses that index's calibration (alpha[k + m_age]), not alpha[k]: the set is
@@ -82,12 +83,19 @@ def predicted_sets(iso: SphereSets, means: np.ndarray, covs: np.ndarray, model: 
     centers[1:][ok] = means[ok]
     radii[1:][ok] = r[ok]
     valid[1:][ok] = True
+    # Cap at the ISO 13855 ball where that is smaller (e.g. a prediction from a window full of held
+    # frames has huge covariances). Sound under the speed bound the time-continuous extension already
+    # assumes: P(miss) <= eps + P(speed bound violated).
+    cap = ok[:, None] & iso.valid[1:, None] & (iso.radii[1:] < radii[1:])
+    centers[1:][cap] = iso.centers[1:][cap]
+    radii[1:][cap] = iso.radii[1:][cap]
     return BuiltSets(SphereSets(iso.t_offsets, centers, radii, valid), fallback=bool((~ok).any()))
 
 
 def occupancy_message(
     human: str, seq: int, stamp: float, sets: SphereSets, *, mode: str, v_max: float, model_id: str,
     epsilon: float | None = None, calibration_id: str = "", fallback: bool = False, ood: bool = False,
+    flags: list[str] | None = None,
 ) -> Occupancy:
     """The wire message; invalid steps carry zero centres/radii and ``valid`` False."""
     valid = np.asarray(sets.valid, dtype=bool)
@@ -97,5 +105,5 @@ def occupancy_message(
         seq=seq, stamp=stamp, human=human, mode=mode, epsilon=epsilon, calibration_id=calibration_id,
         model_id=model_id, v_max=v_max, t_offsets=sets.t_offsets, centers=centers, radii=radii,
         valid=valid, parts=PART_NAMES, part_joints=PART_JOINTS, part_radii=part_radii(radii),
-        fallback=fallback, ood=ood,
+        fallback=fallback, ood=ood, flags=list(flags or []),
     )

@@ -248,7 +248,7 @@ class MotionService:
             n = 0
             while track.deadline <= now and n < MAX_CATCH_UP_TICKS:
                 stamp = time.time() if track.last_stamp is None else track.last_stamp + self.s.dt
-                self.tick(track, stamp, None, None, False, None)
+                self.tick(track, stamp, None, None, False, None, missing=True)
                 self.counters.inc("ticks.watchdog")
                 track.deadline += self.s.dt
                 n += 1
@@ -258,7 +258,7 @@ class MotionService:
 
     # ------------------------------------------------------------------ one tick
     def tick(self, track: Track, stamp: float, pose: np.ndarray | None, cov: np.ndarray | None,
-             valid: bool, t_rx_mono: float | None, publish: bool = True) -> StepResult:
+             valid: bool, t_rx_mono: float | None, publish: bool = True, missing: bool = False) -> StepResult:
         t0 = time.monotonic()
         res = track.alg.step(pose, cov, valid)
         track.last_stamp = stamp
@@ -274,7 +274,8 @@ class MotionService:
             epsilon, cal_id = self.radius_model.epsilon, self.radius_model.calibration_id
         occ = occupancy_message(track.human, track.seq, stamp, sets, mode=self.s.mode, v_max=self.s.v_max,
                                 model_id=self.model_id, epsilon=epsilon, calibration_id=cal_id,
-                                fallback=fallback, ood=not (res.pose_valid and not res.motion_ood))
+                                fallback=fallback, ood=not (res.pose_valid and not res.motion_ood),
+                                flags=[keys.INPUT_MISSING] if missing else [])
         track.pub_occ.put(encode(occ))
         t_pub = time.monotonic()
         valid_slots = res.valid

@@ -8,7 +8,8 @@ Inputs of both are the deployment-protocol windows (world frame, z up, 13 joints
 the training's simulated triangulation (``simulate_estimated_inputs``), i.e. what f_mot sees live.
 
 Online: ``build_slu_scorer(model_path, artefact_path)(H poses, H covs) -> float``; the motion service
-loads it with ``--slu services.motion.slu_motion:slu_from_settings``.
+loads it with ``--slu services.motion.slu_motion:slu_from_settings`` and takes tau_mot from the
+scorer's ``tau`` (the calibrated ``<stem>_tau.json``) unless ``--tau-mot`` is given.
 """
 from __future__ import annotations
 

@@ -17,6 +17,7 @@ from services.shield.failsafe import CycleResult, Failsafe, TrackedHuman
 from services.shield.inputs import StreamState
 from services.shield.separation import HumanSet, min_separation
 from services.shield.workspace import RobotCapsules
+from shared.keys import INPUT_MISSING
 from shared.messages import ShieldState
 
 SEVERITY: dict[str, int] = {"CONTINUE": 0, "SLOW": 1, "STOP": 2}
@@ -76,6 +77,8 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
     h = HumanSet.from_occupancy(occ)
     if age > cfg.max_data_age_s or age > h.horizon_s:
         return Verdict("STOP", "stale", f"data age {age:.3f} s > {min(cfg.max_data_age_s, h.horizon_s):.3f} s", **base)
+    if INPUT_MISSING in occ.flags:
+        return Verdict("STOP", "input_missing", "motion got no pose for this tick (upstream silent)", **base)
     if occ.ood and not occ.fallback:
         return Verdict("STOP", "ood", "OOD occupancy without fallback sets", **base)
     cap: ShieldState = "SLOW" if (occ.ood or occ.fallback) else "CONTINUE"

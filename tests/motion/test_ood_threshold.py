@@ -61,7 +61,7 @@ def test_service_takes_tau_mot_from_the_scorer_artefact() -> None:
     calibrated = SimpleNamespace(tau=SimpleNamespace(tau=12.5))
     assert slu_threshold(MotionSettings(slu=spec), calibrated) == 12.5
     assert slu_threshold(MotionSettings(slu=spec, tau_mot=3.0), calibrated) == 3.0
-    assert slu_threshold(MotionSettings(), None) == math.inf
+    assert slu_threshold(MotionSettings(slu=""), None) == math.inf
     with pytest.raises(ValueError, match="calibrated tau"):
         slu_threshold(MotionSettings(slu=spec), SimpleNamespace(tau=None))
     for bad in ({"slu": "no_such_module_xyz:f"}, {"slu": spec, "tau_mot": math.inf}):

@@ -75,7 +75,7 @@ def test_motion_service_over_the_wire(router_endpoint, client_factory):
     env = dict(os.environ, PYTHONPATH=str(ROOT), HRC_LOG_LEVEL="INFO")
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.motion", "--zenoh-connect", router_endpoint,
-         "--predictor", "constant_velocity", "--mode", "iso13855",
+         "--predictor", "constant_velocity", "--mode", "iso13855", "--slu", "",
          "--max-anchor-age-s", str(MAX_ANCHOR_AGE), "--stats-every-s", "2"],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     seq = 0
@@ -179,7 +179,7 @@ def test_configured_human_without_input_gets_invalid_sets_at_the_rate(router_end
                                     lambda s: pred.append(decode(MotionPrediction, s.payload.to_bytes())))]
     env = dict(os.environ, PYTHONPATH=str(ROOT), HRC_MOTION_HUMANS="h2")
     proc = subprocess.Popen([sys.executable, "-m", "services.motion", "--zenoh-connect", router_endpoint,
-                             "--predictor", "constant_velocity", "--mode", "iso13855"],
+                             "--predictor", "constant_velocity", "--mode", "iso13855", "--slu", ""],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 15.0
@@ -223,11 +223,12 @@ def test_predictor_and_settings_are_checked_at_start():
 
     defaults = MotionSettings()
     assert (defaults.predictor, defaults.mode, defaults.v_max) == ("learned", "conformal", 2.0)
+    assert defaults.slu.endswith("slu_motion:slu_from_settings")
     assert make_predictor(MotionSettings(predictor="constant_velocity")).name == "constant_velocity"
     assert make_predictor(MotionSettings(predictor=f"{__name__}:window_five")).window == 5
     with pytest.raises(ValueError, match="k_pred"):
         make_predictor(MotionSettings(predictor=f"{__name__}:wrong_horizon"))
-    assert make_slu(MotionSettings()) is None
+    assert make_slu(MotionSettings(slu="")) is None
     for bad in ({"n_req": 60}, {"mode": "conformal", "calibration_path": ""}, {"slu": "x:y"}, {"watchdog_periods": 1.0}, {"humans": ""}):
         with pytest.raises(ValidationError):
             MotionSettings(**bad)
@@ -252,7 +253,7 @@ def test_conformal_mode_in_process(router_endpoint, client_factory, tmp_path):
                                   dt_s=1 / RATE, data={"split": "test"}, protocol="unit-test",
                                   model_id="constant_velocity", model_sha256="0" * 64)
     path = conformal.save_calibration(art, tmp_path / "cal.json")
-    settings = MotionSettings(k_in=10, predictor="constant_velocity", mode="conformal",
+    settings = MotionSettings(k_in=10, predictor="constant_velocity", mode="conformal", slu="",
                               calibration_path=str(path), humans=["*"])
     service_sess, sess = client_factory(), client_factory()
     ctx = ServiceContext("motion", "test", settings, ZenohConfig(connect=[router_endpoint]), service_sess,

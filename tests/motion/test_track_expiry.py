@@ -35,7 +35,7 @@ def test_vanished_person_is_deleted_after_expiry(router_endpoint, client_factory
     pub = sess.declare_publisher(keys.pose3d(HUMAN))
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.motion", "--zenoh-connect", router_endpoint,
-         "--predictor", "constant_velocity", "--mode", "iso13855",
+         "--predictor", "constant_velocity", "--mode", "iso13855", "--slu", "",
          "--max-anchor-age-s", "0.4", "--track-expire-s", "1.2"],
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
