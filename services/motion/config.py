@@ -17,7 +17,7 @@ from shared.config import CsvList
 
 _MODELS = Path(__file__).resolve().parents[2] / "models"
 DEFAULT_MODEL = _MODELS / "motion_deployment_j13.pt"
-DEFAULT_CALIBRATION = _MODELS / "calibration_motion_deployment_j13_maxscore_eps0.01.json"
+DEFAULT_CALIBRATION = _MODELS / "calibration_motion_deployment_j13_maxscore_eps0.01_estinputs.json"
 from shared.reachability import DEPLOYMENT_SPEED
 
 
@@ -48,7 +48,8 @@ class MotionSettings(BaseSettings):
     model_path: str = Field(str(DEFAULT_MODEL), description="learned predictor checkpoint")
     calibration_path: str = Field(str(DEFAULT_CALIBRATION),
                                   description="conformal calibration artefact (mode=conformal); the default is "
-                                              "the joint (max-score) calibration at eps 0.01 of the shipped model")
+                                              "the joint (max-score) calibration at eps 0.01 of the shipped "
+                                              "model on estimated inputs (what the service sees)")
     cv_window: int = Field(2, ge=2, description="constant velocity: poses in the least-squares window")
     cv_accel_psd: float = Field(0.5, ge=0.0,
                                 description="constant velocity: white-acceleration PSD q (m^2/s^3)")
