@@ -152,9 +152,8 @@ class DCTFormer(nn.Module):
     def head_parameters(self) -> list[nn.Parameter]:
         return list(self.head_token.parameters()) + list(self.head_mlp.parameters())
 
-    def forward(self, poses: torch.Tensor, cov_feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """poses [B,K_I,J,3] m (canonical), cov_feats [B,K_I,6J+1] -> (μ, L) canonical."""
-        b = poses.shape[0]
+    def trunk(self, poses: torch.Tensor, cov_feats: torch.Tensor) -> torch.Tensor:
+        """Transformer tokens before the final LayerNorm [B, dct_k, d] (also what SLU linearises at)."""
         last = poses[:, -1:]
         resid = (poses - last).flatten(2)
         tokens = self.embed(dct(resid, self.dct_in)) + self.pos
@@ -164,7 +163,13 @@ class DCTFormer(nn.Module):
         tokens = tokens + self.cov_scale * self.cov_embed(dct(cov_feats, self.dct_in))
         for blk in self.blocks:
             tokens = blk(tokens)
-        h = self.norm(tokens)
+        return tokens
+
+    def forward(self, poses: torch.Tensor, cov_feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """poses [B,K_I,J,3] m (canonical), cov_feats [B,K_I,6J+1] -> (μ, L) canonical."""
+        b = poses.shape[0]
+        last = poses[:, -1:]
+        h = self.norm(self.trunk(poses, cov_feats))
         h = torch.cat([h[:, : self.low] + self.mlp_low(h[:, : self.low]),
                        h[:, self.low :] + self.mlp_high(h[:, self.low :])], 1)
         frames = idct(self.out(h), self.dct_in)[:, : self.k_pred]

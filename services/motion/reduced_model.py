@@ -19,7 +19,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.motion.dct import dct
 from services.motion.model import DCTFormer, WorldPredictor, canonical_frame, covariance_features
 from services.motion.slu import Batch, Factor, ModuleReduction
 from shared.joints import JOINT_INDEX
@@ -37,14 +36,14 @@ def reduced_step(k_pred: int) -> int:
 class MotionTrunk(nn.Module):
     """World (poses, covs, valid) -> LayerNorm-normalised trunk tokens, yaw R, last selected joints.
 
-    Mirrors ``DCTFormer.forward`` up to the final LayerNorm (parity with the full model is tested)."""
+    ``DCTFormer.trunk`` plus the final LayerNorm without its affine part (parity with the full model
+    is tested)."""
 
     def __init__(self, core: DCTFormer, joints: tuple[int, ...]) -> None:
         super().__init__()
         self.core = core
         self.canonicalize = core.cfg.canonicalize
         self.hips = core.cfg.hip_joints
-        self.use_velocity = core.use_velocity
         self.eps = core.norm.eps
         self.joints = list(joints)
 
@@ -54,16 +53,7 @@ class MotionTrunk(nn.Module):
         origin, rot = canonical_frame(poses, self.canonicalize, self.hips)
         pc = torch.einsum("bij,btkj->btki", rot, poses - origin)
         cc = torch.einsum("bij,btkjl,bml->btkim", rot, covs, rot)
-        cov_feats = covariance_features(cc, valid)
-        last = pc[:, -1:]
-        resid = (pc - last).flatten(2)
-        tokens = c.embed(dct(resid, c.dct_in)) + c.pos
-        if self.use_velocity:
-            vel = torch.cat([resid[:, -1] - resid[:, -2], resid[:, -1] - resid[:, -3]], -1)
-            tokens = tokens + c.vel_embed(vel).unsqueeze(1)
-        tokens = tokens + c.cov_scale * c.cov_embed(dct(cov_feats, c.dct_in))
-        for blk in c.blocks:
-            tokens = blk(tokens)
+        tokens = c.trunk(pc, covariance_features(cc, valid))
         xhat = F.layer_norm(tokens, (tokens.shape[-1],), eps=self.eps)
         return xhat, rot, poses[:, -1, self.joints].flatten(1)
 
