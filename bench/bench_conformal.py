@@ -206,8 +206,25 @@ def clopper_pearson(k: int, n: int, conf: float = 0.95) -> list[float]:
     return [lo, hi]
 
 
-def _metrics(inside: np.ndarray, radii: np.ndarray, extra: dict | None = None) -> dict:
-    """inside [N, K, J] bool, radii [N, K, J] or broadcastable (m)."""
+BOOTSTRAP_DRAWS = 2000
+
+
+def recording_bootstrap_ci(hits: np.ndarray, group: np.ndarray, conf: float = 0.95, seed: int = 0) -> list[float]:
+    """Percentile CI of a coverage fraction, resampling whole recordings (windows of one recording
+    overlap and share the person and action, so they are not independent; recordings are)."""
+    ids, inv = np.unique(group, return_inverse=True)
+    k = np.bincount(inv, weights=hits.astype(np.float64), minlength=ids.size)
+    n = np.bincount(inv, minlength=ids.size).astype(np.float64)
+    draw = np.random.default_rng(seed).integers(0, ids.size, (BOOTSTRAP_DRAWS, ids.size))
+    frac = k[draw].sum(1) / n[draw].sum(1)
+    a = (1 - conf) / 2
+    return np.quantile(frac, [a, 1 - a]).tolist()
+
+
+def _metrics(inside: np.ndarray, radii: np.ndarray, extra: dict | None = None,
+             group: np.ndarray | None = None) -> dict:
+    """inside [N, K, J] bool, radii [N, K, J] or broadcastable (m); ``group`` [N] recording ids
+    add recording-level bootstrap CIs."""
     r = np.broadcast_to(radii, inside.shape)
     cells, windows = int(inside.size), int(inside.shape[0])
     k_cell, k_win = int(inside.sum()), int(inside.all(axis=(1, 2)).sum())
@@ -229,6 +246,9 @@ def _metrics(inside: np.ndarray, radii: np.ndarray, extra: dict | None = None) -
         "n_cells": cells,
         "n_windows": windows,
     }
+    if group is not None:
+        m["per_cell_coverage_ci95_recordings"] = recording_bootstrap_ci(inside.mean(axis=(1, 2)), group)
+        m["per_window_coverage_ci95_recordings"] = recording_bootstrap_ci(inside.all(axis=(1, 2)), group)
     if extra:
         m.update(extra)
     return m
@@ -258,7 +278,7 @@ def _continuous(test: dict, r: np.ndarray, mid_key: str) -> dict:
 def _sphere_row(test: dict, alpha: np.ndarray, extra: dict) -> dict:
     """Conformal balls B(mean, alpha sqrt(lambda_max)) on the test windows: inside iff ||d|| <= r."""
     r = alpha * np.sqrt(test["lam"].astype(np.float64))
-    m = _metrics(test["dist"] <= r, r, extra)
+    m = _metrics(test["dist"] <= r, r, extra, test["group"])
     m["time_continuous"] = _continuous(test, r, "mid_dist")
     return m
 
@@ -334,7 +354,7 @@ def evaluate(model: _Model, cal: dict, test: dict, eps_list: list[float], prefix
             r_eq = q_m * np.exp(test["logdet"].astype(np.float64) / 6.0)
             rows[f"{prefix}ellipsoid_{tag}"] = _metrics(inside, r_eq, {
                 **base, "calibrator": "per_cell (Mahalanobis score)",
-                "note": "radius columns are the equal-volume sphere radius of each ellipsoid"})
+                "note": "radius columns are the equal-volume sphere radius of each ellipsoid"}, test["group"])
         if artefacts:
             for name, kind, a, w, n, nr, d, e in arts:
                 art = cf.make_artefact(a, epsilon=eps, calibrator=kind, n_windows=n, n_sequences=nr, dt_s=DT,
@@ -353,7 +373,7 @@ def iso_rows(test: dict) -> dict:
     for v in (1.6, 2.0):
         r = np.moveaxis(iso13855_radii(t, r_meas, v), 0, 1)  # [N, K, J]
         row = _metrics(test["iso"] <= r, r, {"v_max_m_s": v, "r_meas_m": float(r_meas.mean()),
-                                             "centre": "last observed pose"})
+                                             "centre": "last observed pose"}, test["group"])
         # ISO sets are closed-form in t: check the 50 fps mid-step truth against r(t) directly.
         r_mid = np.moveaxis(iso13855_radii(t - DT / 2, r_meas, v), 0, 1)
         mid = test["mid_iso"].astype(np.float64)
@@ -411,19 +431,26 @@ def _print_table(rows: dict, model_name: str, n_test: int, n_rec: int, inputs: s
     out.write(f"\nTable II - conformal prediction sets on H3.6M {TEST_SUBJECT} (calibrated on {CAL_SUBJECT}); "
               f"model {model_name}; {n_test} windows from {n_rec} recordings; deployment protocol; "
               f"inputs: {INPUTS_DOC[inputs]}\n")
-    hdr = f"{'method':34s} {'cell cov %':>10s} {'95% CI':>15s} {'window cov %':>12s} {'V paper m3':>10s} {'V mean m3':>10s} {'r p50/p95 m':>12s} {'mid cov % v2':>12s}"
+    hdr = (f"{'method':34s} {'cell cov %':>10s} {'95% CI rec.':>15s} {'window cov %':>12s} {'95% CI rec.':>15s} "
+           f"{'V paper m3':>10s} {'V mean m3':>10s} {'r p50/p95 m':>12s} {'mid cov % v2':>12s}")
     out.write(hdr + "\n" + "-" * len(hdr) + "\n")
     for name, (cov, vol) in PAPER_ROWS.items():
         label = "ISO 13855:2010 (paper)" if name.startswith("iso") else "conformal sets (paper)"
-        out.write(f"{label:34s} {cov:10.2f} {'':>15s} {'':>12s} {vol:10.3f}\n")
+        out.write(f"{label:34s} {cov:10.2f} {'':>15s} {'':>12s} {'':>15s} {vol:10.3f}\n")
+
+    def ci(m: dict, key: str) -> str:
+        lo, hi = m.get(f"{key}_ci95_recordings", m[f"{key}_ci95"])
+        return f"[{100 * lo:.2f},{100 * hi:.2f}]"
+
     for name, m in rows.items():
-        lo, hi = m["per_cell_coverage_ci95"]
         rp = m["radius_percentiles_m"]
-        out.write(f"{name:34s} {100 * m['per_cell_coverage']:10.2f} {f'[{100 * lo:.2f},{100 * hi:.2f}]':>15s} "
-                  f"{100 * m['per_window_coverage']:12.2f} {m['volume_paper_m3']:10.4f} {m['volume_mean_m3']:10.4f} "
+        out.write(f"{name:34s} {100 * m['per_cell_coverage']:10.2f} {ci(m, 'per_cell_coverage'):>15s} "
+                  f"{100 * m['per_window_coverage']:12.2f} {ci(m, 'per_window_coverage'):>15s} "
+                  f"{m['volume_paper_m3']:10.4f} {m['volume_mean_m3']:10.4f} "
                   f"{rp['p50']:5.3f}/{rp['p95']:5.3f} {_mid(m):>12s}\n")
     out.write("V paper = 4/3 pi mean(r)^3 (the paper's metric); V mean = mean of per-sphere volumes. "
-              "CIs assume independent cells/windows (they overlap: optimistic).\n"
+              "CIs: 95 % bootstrap over whole S5 recordings (windows of a recording overlap; the Clopper-Pearson "
+              "*_ci95 in the json assume independent cells/windows and are optimistic).\n"
               "mid cov: truth 20 ms after each step (50 fps) inside the previous step's set grown at 2.0 m/s.\n")
 
 

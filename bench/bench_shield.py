@@ -17,12 +17,14 @@ artefact in models/); the shield runs its real cycle (services/shield/decision.p
 - ``unshielded`` (control, no cycle timings): the shield off, full speed every cycle, so the contact
   metric is shown to fire when nothing stops the robot.
 
-Scenarios: walk_1.6 (walk towards the robot at 1.6 m/s), reach_2.0 (reach into the workspace at
-2.0 m/s), ood_burst (approach_reach with 1 s of OOD frames around the reach), camera_dropout
-(approach_reach with 0.6 s without frames), sprint_2.5 (camera scenario sprint_reach_2p5: run at
-2.5 m/s to 0.6 m from the base and reach at 2.5 m/s into the robot's path while the shield assumes
-v_max = 2.0 m/s: contacts at speed are possible there and reported; also swept over seeds,
-``sprint_2.5_seeds``).
+Scenarios (shared-table work: the person works at a table edge 1.1 m from the robot base, outside
+the Panda's reach but inside the protective distance of 2.0 m/s ISO sets, and steps in to reach into
+the robot's path): walk_1.6 (walk to the table at 1.6 m/s, work there), reach_2.0 (at the table, step
+in to 0.7 m and reach at 2.0 m/s, twice), ood_burst (table_approach_reach with 1 s of OOD frames from
+just before the step-in), camera_dropout (the same with 0.6 s without frames), sprint_2.5 (camera
+scenario table_sprint_2p5: run at 2.5 m/s to the table, then lunge at 2.5 m/s to 0.6 m into the
+robot's path while the shield assumes v_max = 2.0 m/s: contacts at speed are possible there and
+reported). reach_2.0 and sprint_2.5 are also swept over seeds 0..5 (``<scenario>_seeds``).
 
 Per scenario and set type: ``contacts_at_speed`` (episodes where a ground-truth body-part capsule,
 radius = half the part thickness of shared/body.py, touches a robot link capsule, secure radius not
@@ -77,7 +79,8 @@ SET_TYPES: dict[str, str] = {"conformal": "learned_or_cv", "iso": "iso", "confor
 # Control row: the same robot with the shield off (full-speed plan every cycle, people ignored). It
 # shows that the contact metric fires when nothing stops the robot (the check is not vacuous).
 CONTROL = "unshielded"
-SPRINT_SEEDS = 6  # sprint_2.5 is also run over seeds 0..5 (start azimuth / distance jitter): sprint_2.5_seeds
+SWEEP_SEEDS = 6  # these scenarios are also run over seeds 0..5 (start azimuth / distance, stature, timing jitter)
+SWEEP = ("reach_2.0", "sprint_2.5")  # -> results "<scenario>_seeds"
 CAM_DT = 0.04  # 25 Hz camera
 K_PRED = 10
 LATENCY_S = 0.08  # capture -> occupancy at the shield (frame, inference, transport; shield.md §2.5)
@@ -96,13 +99,16 @@ class ScenarioSpec:
     dropout: tuple[float, float] | None = None  # no frames in [t0, t1)
 
 
+# Shared-table work cycles (services/camera/simulation/scenario.py, TABLE_EDGE_M = 1.1 m from the
+# base): close collaboration is where the set type matters; far from the robot both give full speed.
 SCENARIOS: dict[str, ScenarioSpec] = {
-    "walk_1.6": ScenarioSpec("walk_toward_1p6", 20.0),
-    "reach_2.0": ScenarioSpec("reach_2p0", 20.0),
-    "ood_burst": ScenarioSpec("approach_reach", 20.0, ood=(2.2, 3.2)),
-    "camera_dropout": ScenarioSpec("approach_reach", 20.0, dropout=(2.4, 3.0)),
-    # run at 2.5 m/s to 0.6 m and reach at 2.5 m/s into the robot's path, against 2.0 m/s sets
-    "sprint_2.5": ScenarioSpec("sprint_reach_2p5", 20.0),
+    "walk_1.6": ScenarioSpec("table_walk_1p6", 20.0),
+    "reach_2.0": ScenarioSpec("table_reach_2p0", 20.0),
+    # OOD frames / no frames from just before the step-in until the reach (seed 0: step-in at ~9.0 s)
+    "ood_burst": ScenarioSpec("table_approach_reach", 20.0, ood=(8.8, 9.8)),
+    "camera_dropout": ScenarioSpec("table_approach_reach", 20.0, dropout=(9.0, 9.6)),
+    # run at 2.5 m/s to the table, wait, lunge at 2.5 m/s into the robot's path, against 2.0 m/s sets
+    "sprint_2.5": ScenarioSpec("table_sprint_2p5", 20.0),
 }
 
 
@@ -264,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", default="", help="comma-separated scenario names")
     ap.add_argument("--out", default=str(RESULTS))
-    ap.add_argument("--sprint-seeds", type=int, default=SPRINT_SEEDS, help="seeds of the extra sprint sweep (<= 1: none)")
+    ap.add_argument("--sweep-seeds", type=int, default=SWEEP_SEEDS,
+                    help=f"seeds of the extra sweep over {', '.join(SWEEP)} (<= 1: none)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = ShieldSettings(v_human=V_MAX)
@@ -284,16 +291,18 @@ def main(argv: list[str] | None = None) -> int:
                      r["path_progress_cycles"], r["min_truth_clearance_m"], r["states"])
         results[name][CONTROL] = run_episode(name, SCENARIOS[name], set_model(CONTROL, models), args.seed, cfg)[0]
         log.info("%-15s %-9s contacts %d  (shield off)", name, CONTROL, results[name][CONTROL]["contacts_at_speed"])
-    if "sprint_2.5" in names and args.sprint_seeds > 1:
+    for name in (n for n in SWEEP if n in names and args.sweep_seeds > 1):
         sweep: dict = {}
         for sets, kind in SET_TYPES.items():
-            rows = [run_episode("sprint_2.5", SCENARIOS["sprint_2.5"], set_model(kind, models), sd, cfg)[0]
-                    for sd in range(args.sprint_seeds)]
+            rows = [run_episode(name, SCENARIOS[name], set_model(kind, models), sd, cfg)[0]
+                    for sd in range(args.sweep_seeds)]
             sweep[sets] = {"contacts_at_speed": [r["contacts_at_speed"] for r in rows],
+                           "time_full_speed_s": [r["time_full_speed_s"] for r in rows],
                            "min_truth_clearance_m": [r["min_truth_clearance_m"] for r in rows]}
-            log.info("sprint_2.5 seeds 0..%d %-9s contacts %s  min clearance %s", args.sprint_seeds - 1, sets,
-                     sweep[sets]["contacts_at_speed"], sweep[sets]["min_truth_clearance_m"])
-        results["sprint_2.5_seeds"] = sweep
+            log.info("%s seeds 0..%d %-9s contacts %s  full speed %s s  min clearance %s", name, args.sweep_seeds - 1,
+                     sets, sweep[sets]["contacts_at_speed"], sweep[sets]["time_full_speed_s"],
+                     sweep[sets]["min_truth_clearance_m"])
+        results[f"{name}_seeds"] = sweep
     w, c = np.array(wall_all) * 1e3, np.array(cpu_all) * 1e3
     results["cycle_ms"] = {"p50": round(float(np.percentile(w, 50)), 3), "p99": round(float(np.percentile(w, 99)), 3),
                            "cpu_p50": round(float(np.percentile(c, 50)), 3), "cpu_p99": round(float(np.percentile(c, 99)), 3),
@@ -302,7 +311,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         iso_t = results[name]["iso"]["time_full_speed_s"]
         ratio[name] = round(results[name]["conformal"]["time_full_speed_s"] / iso_t, 3) if iso_t > 0 else None
-    results["full_speed_ratio_conformal_over_iso"] = ratio
+    tot_c = sum(results[n]["conformal"]["time_full_speed_s"] for n in names)
+    tot_i = sum(results[n]["iso"]["time_full_speed_s"] for n in names)
+    ratio["all"] = round(tot_c / tot_i, 3) if tot_i > 0 else None  # summed over the scenarios run
+    results["full_speed_ratio_conformal_over_iso"] = ratio  # None: ISO never reached full speed
     results["setup"] = {
         "v_max_mps": V_MAX, "latency_s": LATENCY_S, "camera_hz": 1 / CAM_DT, "cycle_s": cfg.cycle_s,
         "interval_s": cfg.interval_s,

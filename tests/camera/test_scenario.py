@@ -9,6 +9,7 @@ import pytest
 from services.camera.simulation import SCENARIOS, Scene
 from services.camera.simulation import build_scene as _build
 from services.camera.simulation.human import BONE_INDEX
+from services.camera.simulation.scenario import TABLE_EDGE_M, TABLE_STEP_IN_M
 from shared.joints import JOINT_INDEX as J
 
 
@@ -98,7 +99,8 @@ def test_approach_reach_script(default_scene) -> None:
     assert 1.1 < v.max() < 1.25
 
 
-@pytest.mark.parametrize("name,speed", [("walk_toward_1p6", 1.6), ("sprint_2p5", 2.5)])
+@pytest.mark.parametrize("name,speed", [("walk_toward_1p6", 1.6), ("sprint_2p5", 2.5), ("table_walk_1p6", 1.6),
+                                        ("table_sprint_2p5", 2.5)])
 def test_walk_speeds(name: str, speed: float) -> None:
     _, p = sample(build_scene(name, 0).humans[0].motion, 0.01)
     v = np.linalg.norm(np.diff(_pelvis(p)[:, :2], axis=0), axis=1) / 0.01
@@ -109,6 +111,24 @@ def test_reach_speed_reaches_cap() -> None:
     _, p = sample(build_scene("reach_2p0", 0).humans[0].motion, 0.002)
     v = np.linalg.norm(np.diff(p[:, J["r_wrist"]], axis=0), axis=1) / 0.002
     assert 1.9 < v.max() <= 2.0 + 1e-6
+
+
+@pytest.mark.parametrize("name,closest", [("table_walk_1p6", TABLE_EDGE_M), ("table_reach_2p0", TABLE_STEP_IN_M),
+                                          ("table_approach_reach", TABLE_STEP_IN_M), ("table_sprint_2p5", 0.6)])
+def test_table_scenarios_dwell_at_the_table_edge(name: str, closest: float) -> None:
+    """The shield scenarios: most of the time at the table edge, in only as close as scripted."""
+    ts, p = sample(build_scene(name, 0).humans[0].motion, 0.02)
+    d = np.linalg.norm(_pelvis(p)[:, :2], axis=1)
+    assert abs(d.min() - closest) < 0.03
+    at_table = np.abs(d - TABLE_EDGE_M) < 0.03
+    assert at_table.mean() > 0.3  # the person works at the table for a good part of the loop
+
+
+def test_table_reach_enters_the_robot_region() -> None:
+    _, p = sample(build_scene("table_reach_2p0", 0).humans[0].motion, 0.002)
+    v = np.linalg.norm(np.diff(p[:, J["r_wrist"]], axis=0), axis=1) / 0.002
+    assert 1.9 < v.max() <= 2.0 + 1e-6
+    assert np.linalg.norm(p[:, J["r_wrist"], :2], axis=1).min() < 0.55  # the Panda reaches 0.855 m
 
 
 def test_two_person_ids_and_override() -> None:

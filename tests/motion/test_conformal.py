@@ -359,3 +359,16 @@ def test_bench_clopper_pearson_matches_exact_binomial_interval() -> None:
     for k, n in [(0, 10), (10, 10), (97, 100), (64000, 64673)]:
         ci = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="exact")
         assert clopper_pearson(k, n) == pytest.approx([ci.low, ci.high], abs=1e-9)
+
+
+def test_bench_recording_bootstrap_ci_resamples_whole_recordings() -> None:
+    from bench.bench_conformal import recording_bootstrap_ci
+
+    group = np.repeat(np.arange(20), 50)
+    assert recording_bootstrap_ci(np.ones(group.size, bool), group) == [1.0, 1.0]
+    # Misses concentrated in 2 of 20 recordings: much wider than the window-level binomial interval.
+    hits = ~np.isin(group, [3, 11])
+    lo, hi = recording_bootstrap_ci(hits, group)
+    assert lo < 0.85 < 0.9 < hi <= 1.0
+    window_ci = stats.binomtest(int(hits.sum()), hits.size).proportion_ci(method="exact")
+    assert hi - lo > 3 * (window_ci.high - window_ci.low)

@@ -106,6 +106,15 @@ _APPROACH_REACH = HumanScript(phases=(
     stand(0.8),
 ))
 
+# Shared-table work (the shield scenarios of bench/bench_shield.py): the person stands at a table
+# edge TABLE_EDGE_M from the robot base, outside the robot's reach (a Panda reaches 0.855 m) but
+# inside the ISO 13855 protective distance of a 2.0 m/s set, and reaches into the robot's
+# pick-and-place region from there (the hand gets within about 0.6 m of the base).
+TABLE_EDGE_M = 1.1
+TABLE_STEP_IN_M = 0.7
+_TABLE_REACH_A = (0.35, 0.05, 0.45)
+_TABLE_REACH_B = (0.35, -0.10, 0.60)
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
@@ -139,6 +148,42 @@ SCENARIOS: dict[str, Scenario] = {
             speed_cap_mps=3.0,
             description="run at 2.5 m/s to 0.6 m from the robot and reach at 2.5 m/s peak wrist speed into "
                         "its pick-and-place path (the ready pose in front); exceeds a 2.0 m/s speed bound",
+        ),
+        Scenario(
+            "table_walk_1p6", (HumanScript(phases=(stand(1.0), walk(TABLE_EDGE_M, 1.6), stand(12.0))),),
+            description=f"walk towards the robot at 1.6 m/s and work at the table edge {TABLE_EDGE_M} m from its base",
+        ),
+        Scenario(
+            "table_reach_2p0",
+            (HumanScript(start_distance=TABLE_EDGE_M, phases=(
+                stand(2.5), walk(TABLE_STEP_IN_M, 1.0), reach(_TABLE_REACH_A, 2.0), hold(0.5), retract(2.0),
+                step_back(TABLE_EDGE_M - TABLE_STEP_IN_M, 0.8),
+                stand(2.5), walk(TABLE_STEP_IN_M, 1.0), reach(_TABLE_REACH_B, 2.0), hold(0.5), retract(2.0),
+                step_back(TABLE_EDGE_M - TABLE_STEP_IN_M, 0.8),
+            )),),
+            description=f"work at the table edge {TABLE_EDGE_M} m from the base; step in to {TABLE_STEP_IN_M} m "
+                        "and reach into the robot's path at 2.0 m/s peak wrist speed, step back; twice",
+        ),
+        Scenario(
+            "table_approach_reach",
+            (HumanScript(phases=(
+                stand(1.0), walk(TABLE_EDGE_M, 1.2), stand(5.0), walk(TABLE_STEP_IN_M, 1.0),
+                reach(_TABLE_REACH_A, 2.0), hold(1.0), retract(1.5), step_back(TABLE_EDGE_M - TABLE_STEP_IN_M, 0.8),
+                stand(5.0), step_back(0.8, 0.8), stand(0.8),
+            )),),
+            description=f"walk to the table edge {TABLE_EDGE_M} m from the base, work there, step in "
+                        "and reach into the robot's path, step back to the table, work, walk back to the start",
+        ),
+        Scenario(
+            "table_sprint_2p5",
+            (HumanScript(start_distance=4.0, phases=(
+                stand(1.0), walk(TABLE_EDGE_M, 2.5), stand(6.0), walk(0.6, 2.5), reach((0.30, 0.0, 0.5), 2.5),
+                hold(0.6), retract(2.0), step_back(TABLE_EDGE_M - 0.6, 0.8), stand(4.0),
+            )),),
+            speed_cap_mps=3.0,
+            description=f"run at 2.5 m/s to the table edge {TABLE_EDGE_M} m from the base, wait, then lunge at "
+                        "2.5 m/s to 0.6 m and reach into the pick-and-place path, step back to the table and work; "
+                        "exceeds a 2.0 m/s speed bound",
         ),
         Scenario(
             "two_person",
