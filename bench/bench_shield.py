@@ -15,7 +15,7 @@ artefact in models/); the shield runs its real cycle (services/shield/decision.p
 - ``conformal_cv``: constant-velocity predictor with the paper's per-cell calibration (extra row);
 - ``iso``: ISO 13855 balls r_meas + v_max t around the last valid measured pose;
 - ``unshielded`` (control, no cycle timings): the shield off, full speed every cycle, so the contact
-  metric is shown to fire when nothing stops the robot.
+  metric is shown to fire when nothing stops the robot (also in the seed sweeps).
 
 Scenarios (shared-table work: the person works at a table edge 1.1 m from the robot base, outside
 the Panda's reach but inside the protective distance of 2.0 m/s ISO sets, and steps in to reach into
@@ -293,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("%-15s %-9s contacts %d  (shield off)", name, CONTROL, results[name][CONTROL]["contacts_at_speed"])
     for name in (n for n in SWEEP if n in names and args.sweep_seeds > 1):
         sweep: dict = {}
-        for sets, kind in SET_TYPES.items():
+        for sets, kind in {**SET_TYPES, CONTROL: CONTROL}.items():
             rows = [run_episode(name, SCENARIOS[name], set_model(kind, models), sd, cfg)[0]
                     for sd in range(args.sweep_seeds)]
             sweep[sets] = {"contacts_at_speed": [r["contacts_at_speed"] for r in rows],
