@@ -48,6 +48,9 @@ class Pose2DSettings(BaseSettings):
     iou: float = Field(0.7, gt=0, le=1, description="NMS IoU threshold (one-to-many branch)")
     nms_free: bool = Field(False, description="use the one-to-one (NMS-free) branch instead of one-to-many + NMS")
     max_det: int = Field(20, ge=1, le=300, description="most people per image")
+    slu_2d_basis: str = Field("", description="SLU_2D basis (python -m services.pose2d.slu_2d build; its calibrated "
+                              "<stem>_tau.json must sit beside it): with backend='yolo' every detection gets an SLU_2D "
+                              "score and a view scoring above tau is OOD ('slu_2d'); empty: no score")
     # ---- several people (association across views, tracking across frames)
     multi_person: bool = Field(True, description="associate and track several people (ids prefix+n); off: "
                                "the best person per view, published under the simulator's human id")
@@ -93,6 +96,9 @@ class Pose2DSettings(BaseSettings):
             raise ValueError("ood_rate > 0 needs at least one event type")
         if self.backend == "yolo" and self.cross_view == "calibrate":
             raise ValueError("cross_view='calibrate' needs simulator truth; with backend='yolo' use 'artefact' or 'fixed'")
+        if self.slu_2d_basis and self.backend != "yolo":
+            raise ValueError("slu_2d_basis scores YOLO26-pose detections: it needs backend='yolo' (the simulated "
+                             "backend draws its own OOD events)")
         if self.cams and len(self.cams) != 2:
             raise ValueError(f"cams={self.cams}: stereo triangulation takes exactly two cameras")
         return self

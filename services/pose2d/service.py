@@ -71,8 +71,15 @@ def make_detector(settings: Pose2DSettings, calib: Calibration, log: logging.Log
     if settings.backend == "yolo":
         from services.pose2d.yolo_detector import YoloPoseDetector  # optional extra: torch + ultralytics
 
-        return YoloPoseDetector(settings.weights, device=settings.device, imgsz=settings.imgsz, conf=settings.conf,
-                                iou=settings.iou, nms_free=settings.nms_free, max_det=settings.max_det, logger=log)
+        det = YoloPoseDetector(settings.weights, device=settings.device, imgsz=settings.imgsz, conf=settings.conf,
+                               iou=settings.iou, nms_free=settings.nms_free, max_det=settings.max_det, logger=log)
+        if settings.slu_2d_basis:  # SLU_2D: score every detection, flag a view above the calibrated tau
+            from services.pose2d.slu_2d import Slu2dScorer
+
+            scorer = Slu2dScorer.load(det.model, settings.slu_2d_basis, imgsz=settings.imgsz,
+                                      nms_free=settings.nms_free, weights=settings.weights)
+            det.set_ood_scorer(scorer, scorer.tau.tau if scorer.tau is not None else None)
+        return det
     raise ValueError(f"backend {settings.backend!r} not available")
 
 

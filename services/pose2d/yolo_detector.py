@@ -14,6 +14,7 @@ module costs nothing; constructing :class:`YoloPoseDetector` needs them.
 """
 from __future__ import annotations
 
+import inspect
 import logging
 import os
 from dataclasses import dataclass
@@ -28,10 +29,13 @@ from services.pose2d.detector import Detection2D, ImageDetector
 
 SOURCE = "yolo"
 # SLU_2D hook (paper Sec. III-D, for the 2D detector): called with the model, the letterboxed input
-# tensor and the kept rows (N, 91); returns N OOD scores (higher = more out of distribution) that become
-# Detection2D.ood_score -> Pose3D.ood_score. The SLU implementation (services/motion/slu.py, generic over
-# a torch module) is not wired to the YOLO model yet: with no scorer the score is None (not computed).
-OodScorer = Callable[[Any, Any, np.ndarray], np.ndarray]
+# tensor and the kept rows (N, 91), plus ``anchors=`` (N anchor indices into the head's concatenated anchor
+# list) when the callable has an ``anchors`` parameter; returns N OOD scores (higher = more out of
+# distribution) that become Detection2D.ood_score -> Pose3D.ood_score. services/pose2d/slu_2d.py's
+# Slu2dScorer is the SLU one; with ``ood_tau`` a score > tau (or NaN) flags the view OOD ("slu_2d").
+# With no scorer the score is None (not computed).
+OodScorer = Callable[..., np.ndarray]
+OOD_REASON = "slu_2d"
 # COCO keypoint index of each of our 13 joints (shared.joints order): nose, shoulders, elbows, wrists,
 # hips, knees, ankles.
 COCO_TO_OURS = np.array([0, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16])
@@ -181,7 +185,8 @@ class YoloPoseDetector(ImageDetector):
 
     def __init__(self, weights: str | Path | Any, device: str = "auto", imgsz: int = 640, conf: float = 0.25,
                  iou: float = 0.7, nms_free: bool = False, max_det: int = 20, fuse: bool = True,
-                 ood_scorer: OodScorer | None = None, logger: logging.Logger | None = None) -> None:
+                 ood_scorer: OodScorer | None = None, ood_tau: float | None = None,
+                 logger: logging.Logger | None = None) -> None:
         import torch
 
         from ultralytics.nn.modules.head import Pose26
@@ -201,10 +206,20 @@ class YoloPoseDetector(ImageDetector):
             model = model.to(memory_format=torch.channels_last)
         self.model = model
         self.head = head
-        self.ood_scorer = ood_scorer
+        self.set_ood_scorer(ood_scorer, ood_tau)
         self._last_input: Any = None
+        self.last_anchors = np.zeros(0, np.int64)  # anchor index of each row of the last raw_rows()
         self.log.info("YOLO26-pose %s on %s: imgsz=%d branch=%s conf=%.2f (sigma kept)", where, self.device, imgsz,
                       "one-to-one (NMS-free)" if nms_free else "one-to-many + NMS", conf)
+
+    def set_ood_scorer(self, scorer: OodScorer | None, tau: float | None = None) -> None:
+        """Attach an OOD scorer (after construction, since SLU_2D needs the prepared model) and its
+        calibrated threshold (None: scores only, no flag)."""
+        self.ood_scorer, self.ood_tau = scorer, tau
+        try:
+            self._scorer_takes_anchors = scorer is not None and "anchors" in inspect.signature(scorer).parameters
+        except (TypeError, ValueError):  # a builtin without a signature
+            self._scorer_takes_anchors = False
 
     def preprocess(self, image: np.ndarray) -> tuple[Any, Letterbox]:
         """BGR uint8 HxWx3 -> letterboxed RGB float tensor 1x3xhxw in [0, 1]."""
@@ -218,7 +233,8 @@ class YoloPoseDetector(ImageDetector):
 
     def raw_rows(self, image: np.ndarray) -> tuple[np.ndarray, Letterbox]:
         """Kept detections (N, 6 + 51 + 34) in letterbox pixels: box xyxy, score, class, keypoints
-        (x, y, visibility) x 17, sigma (x, y) x 17; and the letterbox."""
+        (x, y, visibility) x 17, sigma (x, y) x 17; and the letterbox. Each row's anchor index (which grid
+        cell of which level made it; SLU_2D linearises the head there) is left in ``last_anchors``."""
         import torch
 
         from ultralytics.utils.nms import non_max_suppression
@@ -226,17 +242,29 @@ class YoloPoseDetector(ImageDetector):
         x, info = self.preprocess(image)
         self._last_input = x
         with torch.inference_mode():
-            y = self.model(x)
-            y = y[0] if isinstance(y, (tuple, list)) else y
-            rows = non_max_suppression(y, self.conf, self.iou, nc=1, max_det=self.max_det, end2end=self.nms_free)[0]
-        return rows.float().cpu().numpy(), info
+            out = self.model(x)
+            y, raw = (out[0], out[1]) if isinstance(out, (tuple, list)) else (out, None)
+            kept, keep = non_max_suppression(y, self.conf, self.iou, nc=1, max_det=self.max_det, end2end=self.nms_free,
+                                             return_idxs=True)
+            idx = keep[0].view(-1).long()
+            if self.nms_free and len(idx):  # rows index the head's top-k: map back to anchors (-1: unknown)
+                if raw is None:
+                    idx = torch.full_like(idx, -1)
+                else:
+                    p = raw["one2one"] if "one2one" in raw else raw
+                    idx = self.head.get_topk_index(p["scores"].sigmoid().permute(0, 2, 1), self.head.max_det)[2][0][idx]
+        self.last_anchors = idx.cpu().numpy().astype(np.int64)
+        return kept[0].float().cpu().numpy(), info
 
     def detect_image(self, cam: str, image: np.ndarray) -> list[Detection2D]:
         rows, info = self.raw_rows(image)
-        scores = (np.asarray(self.ood_scorer(self.model, self._last_input, rows), float).reshape(-1)
-                  if self.ood_scorer is not None and len(rows) else np.full(len(rows), np.nan))
+        scores = np.full(len(rows), np.nan)
+        if self.ood_scorer is not None and len(rows):
+            extra = {"anchors": self.last_anchors} if self._scorer_takes_anchors else {}
+            scores = np.asarray(self.ood_scorer(self.model, self._last_input, rows, **extra), float).reshape(-1)
         out = []
         for r, sc in zip(rows, scores):
+            flagged = self.ood_scorer is not None and self.ood_tau is not None and not (sc <= self.ood_tau)  # NaN: OOD
             kp = r[6:6 + 3 * NUM_COCO].reshape(NUM_COCO, 3)
             sig = r[6 + 3 * NUM_COCO:6 + 5 * NUM_COCO].reshape(NUM_COCO, 2)
             xy = info.to_original(kp[:, :2])[COCO_TO_OURS]
@@ -246,6 +274,7 @@ class YoloPoseDetector(ImageDetector):
             box = np.concatenate([info.to_original(r[0:2]), info.to_original(r[2:4])])
             out.append(Detection2D(cam=cam, keypoints=xy.astype(np.float64), cov=cov,
                                    confidence=kp[COCO_TO_OURS, 2].astype(np.float64), box=box.astype(np.float64),
-                                   score=float(r[4]), source=SOURCE,
+                                   score=float(r[4]), source=SOURCE, ood=bool(flagged),
+                                   ood_reason=OOD_REASON if flagged else "",
                                    ood_score=float(sc) if np.isfinite(sc) else None))
         return out

@@ -8,21 +8,15 @@ re-drawn so every anchor differs), small images (the CPU is shared).
 from __future__ import annotations
 
 import copy
-import os
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("YOLO_OFFLINE", "1")
-os.environ.setdefault("YOLO_AUTOINSTALL", "false")
-os.environ.setdefault("YOLO_CONFIG_DIR", "/tmp/ultralytics-config")
-try:  # ultralytics needs an importable torchvision; under the main .venv it is absent on purpose
-    import torch
-    import ultralytics  # noqa: F401
-    from ultralytics.nn.tasks import PoseModel
-except Exception as exc:  # ImportError, or torchvision's operator registration failing
-    pytest.skip(f"ultralytics not importable ({type(exc).__name__}: {exc}); install .venv-yolo "
-                "(requirements-yolo.txt) to run the YOLO backend tests", allow_module_level=True)
+from tests.pose2d.yolo_env import require_ultralytics
+
+require_ultralytics("YOLO backend tests")
+import torch  # noqa: E402
+from ultralytics.nn.tasks import PoseModel  # noqa: E402
 
 from services.pose2d.yolo_detector import (  # noqa: E402
     COCO_TO_OURS,

@@ -108,8 +108,8 @@ _APPROACH_REACH = HumanScript(phases=(
 
 # Shared-table work (the shield scenarios of bench/bench_shield.py): the person stands at a table
 # edge TABLE_EDGE_M from the robot base, outside the robot's reach (a Panda reaches 0.855 m) but
-# inside the ISO 13855 protective distance of a 2.0 m/s set, and reaches into the robot's
-# pick-and-place region from there (the hand gets within about 0.6 m of the base).
+# inside the ISO 13855 protective distance of a 2.0 m/s set, and steps in to TABLE_STEP_IN_M to reach
+# into the robot's pick-and-place region (the wrist gets within about 0.52 m of the base).
 TABLE_EDGE_M = 1.1
 TABLE_STEP_IN_M = 0.7
 _TABLE_REACH_A = (0.35, 0.05, 0.45)
