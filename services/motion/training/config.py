@@ -123,11 +123,13 @@ def profile(name: str) -> ProfileConfig:
     if name == "literature":
         return ProfileConfig(
             name="literature",
-            # The shipped models keep embed_norm=True. A/B on this CPU (400 steps, literature):
-            # embed_norm=False gave S11 val MPJPE 40.4 vs 43.4 mm; not yet trained in full.
-            model=MotionModelConfig(num_joints=22, canonicalize=False),
+            # embed_norm=False: A/B on this CPU (1,200 steps, S11 val, 22 joints, one thread each):
+            # 13.3 / 63.4 mm at 80 / 400 ms against 16.3 / 67.0 with embed_norm=True (same speed);
+            # dct_k=50 instead of 25 was worse (17.2 / 68.2) and 1.7x slower per step.
+            # 16,000 steps fill the 36-min budget on a quiet machine (~8 steps/s, one thread).
+            model=MotionModelConfig(num_joints=22, canonicalize=False, embed_norm=False),
             augment=AugmentConfig(time_reversal_p=0.5),
-            stages=_stages(False, stage1_steps=9000, stage1_minutes=36.0, tail_minutes=(4.0, 5.0)),
+            stages=_stages(False, stage1_steps=16000, stage1_minutes=36.0, tail_minutes=(4.0, 5.0)),
             final_stage=3,
         )
     raise ValueError(f"unknown profile {name!r}; use 'deployment' or 'literature'")
