@@ -303,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
                      sets, sweep[sets]["contacts_at_speed"], sweep[sets]["time_full_speed_s"],
                      sweep[sets]["min_truth_clearance_m"])
         results[f"{name}_seeds"] = sweep
+        for sets, row in sweep.items():  # beside the seed-0 row, so a reader of <scenario>.<sets> sees them
+            results[name][sets]["contacts_at_speed_seeds_0_%d" % (args.sweep_seeds - 1)] = row["contacts_at_speed"]
     w, c = np.array(wall_all) * 1e3, np.array(cpu_all) * 1e3
     results["cycle_ms"] = {"p50": round(float(np.percentile(w, 50)), 3), "p99": round(float(np.percentile(w, 99)), 3),
                            "cpu_p50": round(float(np.percentile(c, 50)), 3), "cpu_p99": round(float(np.percentile(c, 99)), 3),
