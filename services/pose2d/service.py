@@ -78,7 +78,7 @@ def make_detector(settings: Pose2DSettings, calib: Calibration, log: logging.Log
 
             scorer = Slu2dScorer.load(det.model, settings.slu_2d_basis, imgsz=settings.imgsz,
                                       nms_free=settings.nms_free, weights=settings.weights)
-            det.set_ood_scorer(scorer, scorer.tau.tau if scorer.tau is not None else None)
+            det.set_ood_scorer(scorer, scorer.tau.tau)  # load() refuses a basis without its tau
         return det
     raise ValueError(f"backend {settings.backend!r} not available")
 

@@ -237,9 +237,7 @@ class Slu2dScorer:
         batch = self.reduced.prepare(x, None if anchors is None else torch.as_tensor(anchors), feats=feats)
         return np.maximum(self.slu.score_batch(batch).detach().double().numpy(), 0.0)
 
-    def __call__(self, model: Any, x: Any, rows: np.ndarray, anchors: np.ndarray | None = None) -> np.ndarray:
-        if anchors is None:
-            raise ValueError("Slu2dScorer needs the kept rows' anchor indices (YoloPoseDetector passes them)")
+    def __call__(self, model: Any, x: Any, rows: np.ndarray, anchors: np.ndarray) -> np.ndarray:
         if model is not self.reduced.model:
             raise ValueError("Slu2dScorer was built for another model object than the detector's")
         if len(anchors) != len(rows):

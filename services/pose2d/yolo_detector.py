@@ -14,7 +14,6 @@ module costs nothing; constructing :class:`YoloPoseDetector` needs them.
 """
 from __future__ import annotations
 
-import inspect
 import logging
 import os
 from dataclasses import dataclass
@@ -29,12 +28,12 @@ from services.pose2d.detector import Detection2D, ImageDetector
 
 SOURCE = "yolo"
 # SLU_2D hook (paper Sec. III-D, for the 2D detector): called with the model, the letterboxed input
-# tensor and the kept rows (N, 91), plus ``anchors=`` (N anchor indices into the head's concatenated anchor
-# list) when the callable has an ``anchors`` parameter; returns N OOD scores (higher = more out of
+# tensor, the kept rows (N, 91) and their anchors (N indices into the head's concatenated anchor list);
+# returns N OOD scores (higher = more out of
 # distribution) that become Detection2D.ood_score -> Pose3D.ood_score. services/pose2d/slu_2d.py's
 # Slu2dScorer is the SLU one; with ``ood_tau`` a score > tau (or NaN) flags the view OOD ("slu_2d").
 # With no scorer the score is None (not computed).
-OodScorer = Callable[..., np.ndarray]
+OodScorer = Callable[[Any, Any, np.ndarray, np.ndarray], np.ndarray]
 OOD_REASON = "slu_2d"
 # COCO keypoint index of each of our 13 joints (shared.joints order): nose, shoulders, elbows, wrists,
 # hips, knees, ankles.
@@ -216,10 +215,6 @@ class YoloPoseDetector(ImageDetector):
         """Attach an OOD scorer (after construction, since SLU_2D needs the prepared model) and its
         calibrated threshold (None: scores only, no flag)."""
         self.ood_scorer, self.ood_tau = scorer, tau
-        try:
-            self._scorer_takes_anchors = scorer is not None and "anchors" in inspect.signature(scorer).parameters
-        except (TypeError, ValueError):  # a builtin without a signature
-            self._scorer_takes_anchors = False
 
     def preprocess(self, image: np.ndarray) -> tuple[Any, Letterbox]:
         """BGR uint8 HxWx3 -> letterboxed RGB float tensor 1x3xhxw in [0, 1]."""
@@ -260,8 +255,8 @@ class YoloPoseDetector(ImageDetector):
         rows, info = self.raw_rows(image)
         scores = np.full(len(rows), np.nan)
         if self.ood_scorer is not None and len(rows):
-            extra = {"anchors": self.last_anchors} if self._scorer_takes_anchors else {}
-            scores = np.asarray(self.ood_scorer(self.model, self._last_input, rows, **extra), float).reshape(-1)
+            scores = np.asarray(self.ood_scorer(self.model, self._last_input, rows, self.last_anchors),
+                                float).reshape(-1)
         out = []
         for r, sc in zip(rows, scores):
             flagged = self.ood_scorer is not None and self.ood_tau is not None and not (sc <= self.ood_tau)  # NaN: OOD

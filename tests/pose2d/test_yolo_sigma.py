@@ -133,10 +133,10 @@ def test_detect_model_is_refused():
 
 
 def test_ood_scorer_hook_reaches_the_detections(model, image):
-    """SLU_2D plugs in here: the scorer sees the model, the letterboxed input and the kept rows."""
+    """SLU_2D plugs in here: the scorer sees the model, the letterboxed input, the kept rows and anchors."""
     seen = {}
 
-    def scorer(m, x, rows):
+    def scorer(m, x, rows, anchors):
         seen["shape"] = tuple(x.shape)
         return np.arange(len(rows), dtype=float) / 10.0
 
