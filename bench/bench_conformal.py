@@ -44,6 +44,7 @@ from scipy import stats
 from services.motion import conformal as cf
 from services.motion.iso13855 import measurement_radius
 from services.motion.windows import WindowBank, load_sequences
+from shared.artefacts import update_manifest
 from shared.h36m import resolve_data_dir
 from shared.joints import JOINT_NAMES
 from shared.reachability import grow_radius_at, iso13855_radii
@@ -249,6 +250,15 @@ def _metrics(inside: np.ndarray, radii: np.ndarray, extra: dict | None = None,
     if group is not None:
         m["per_cell_coverage_ci95_recordings"] = recording_bootstrap_ci(inside.mean(axis=(1, 2)), group)
         m["per_window_coverage_ci95_recordings"] = recording_bootstrap_ci(inside.all(axis=(1, 2)), group)
+        eps = (extra or {}).get("epsilon")
+        if eps is not None:  # what the session-level rows promise: each recording's own coverage
+            ids = np.unique(group)
+            cell = np.array([inside[group == r].mean() for r in ids])
+            win = np.array([inside[group == r].all(axis=(1, 2)).mean() for r in ids])
+            m["recordings_cell_coverage_ge_target"] = float((cell >= 1 - eps).mean())
+            m["recordings_window_coverage_ge_target"] = float((win >= 1 - eps).mean())
+            m["recording_cell_coverage_min"] = float(cell.min())
+            m["recording_window_coverage_min"] = float(win.min())
     if extra:
         m.update(extra)
     return m
@@ -337,6 +347,22 @@ def evaluate(model: _Model, cal: dict, test: dict, eps_list: list[float], prefix
             "alpha_star": float((alpha_w / weights).mean()), "alpha_mean": float(alpha_w.mean())})
         data_w = {**data, "weights_fit": "even-indexed S11 recordings (sorted)", "alpha_star_fit": "odd-indexed S11 recordings"}
         arts.append(("maxscore", "max_score", alpha_w, weights, n_half, rec_half, data_w, None))
+        # Session-level rows: recordings as the exchangeable unit (services/motion/conformal.py).
+        sess = {"delta": cf.SESSION_DELTA}
+        alpha_s = cf.calibrate_per_cell_session(a_cal, cal["group"], eps)
+        rows[f"{prefix}session_{tag}"] = _sphere_row(test, alpha_s, {
+            **base, **sess, "calibrator": f"per_cell_session (per-recording quantiles, rank "
+            f"{cf.conformal_rank(n_rec, cf.SESSION_DELTA)} of {n_rec})", "alpha_mean": float(alpha_s.mean())})
+        data_s = {**data, "delta": cf.SESSION_DELTA}
+        arts.append(("session", "per_cell_session", alpha_s, None, n_cal, n_rec, data_s, None))
+        alpha_sw = cf.calibrate_max_score_session(a_cal[wcal], cal["group"][wcal], eps, weights)
+        rows[f"{prefix}maxscore_session_{tag}"] = _sphere_row(test, alpha_sw, {
+            **base, **sess, "calibrator": f"max_score_session (weights on half the S11 recordings, alpha* = rank "
+            f"{cf.conformal_rank(rec_half, cf.SESSION_DELTA)} of the other {rec_half} recordings' quantiles)",
+            "n_calibration_windows": n_half, "n_calibration_recordings": rec_half,
+            "alpha_star": float((alpha_sw / weights).mean()), "alpha_mean": float(alpha_sw.mean())})
+        arts.append(("maxscore_session", "max_score_session", alpha_sw, weights, n_half, rec_half,
+                     {**data_w, "delta": cf.SESSION_DELTA}, None))
         try:
             arts += _binned_rows(rows, prefix, tag, base, a_cal, cal, test, eps, wfit, wcal, data, n_cal, n_rec)
         except cf.CalibrationError as exc:
@@ -362,6 +388,7 @@ def evaluate(model: _Model, cal: dict, test: dict, eps_list: list[float], prefix
                                        weights=w, lambda_edges=e)
                 path = cf.save_calibration(art, MODELS_DIR / f"calibration_{model.slug}_{name}_{tag}{INPUTS_SUFFIX[inputs]}.json")
                 rows[f"{prefix}{name}_{tag}"]["artefact"] = {"path": str(path.relative_to(ROOT)), "id": art.id}
+                update_manifest([path])
     return rows
 
 
@@ -502,8 +529,9 @@ def main(argv: list[str] | None = None) -> int:
     rows[main]["aci_monitor"] = aci_replay(test_main, np.asarray(rows[main]["_alpha"]), 0.01)
     for row in rows.values():
         row.pop("_alpha", None)
-    order = ["paper_eps0.01", "maxscore_eps0.01", "paper_eps0.001", "maxscore_eps0.001", "iso_1.6", "iso_2.0"]
-    rows = {k: rows[k] for k in order} | {k: v for k, v in rows.items() if k not in order}
+    order = ["paper_eps0.01", "maxscore_eps0.01", "session_eps0.01", "maxscore_session_eps0.01",
+             "paper_eps0.001", "maxscore_eps0.001", "session_eps0.001", "maxscore_session_eps0.001", "iso_1.6", "iso_2.0"]
+    rows = {k: rows[k] for k in order if k in rows} | {k: v for k, v in rows.items() if k not in order}
     result = {
         "protocol": {"calibration": CAL_SUBJECT, "test": TEST_SUBJECT, "coordinates": "world, z up, metres",
                      "joints": list(JOINT_NAMES), "k_in": K_I, "k_pred": K_P, "dt_s": DT, "stride": 1,

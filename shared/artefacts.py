@@ -12,3 +12,23 @@ def file_sha256(path: str | Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def update_manifest(paths: list[Path], manifest_name: str = "SHA256SUMS") -> Path:
+    """Record the current sha256 of ``paths`` in the ``SHA256SUMS`` beside them (sorted by name);
+    every tool that writes into models/ calls this, so the manifest never goes stale."""
+    if not paths:
+        raise ValueError("no paths")
+    folder = Path(paths[0]).parent
+    manifest = folder / manifest_name
+    entries: dict[str, str] = {}
+    if manifest.is_file():
+        for line in manifest.read_text().splitlines():
+            digest, name = line.split(maxsplit=1)
+            entries[name.strip()] = digest
+    for p in map(Path, paths):
+        if p.parent != folder:
+            raise ValueError(f"{p} is not in {folder}")
+        entries[p.name] = file_sha256(p)
+    manifest.write_text("".join(f"{d}  {n}\n" for n, d in sorted(entries.items())))
+    return manifest

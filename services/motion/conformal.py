@@ -10,6 +10,11 @@ it inherits whatever guarantee alpha was calibrated for:
   disjoint split or all ones); P(all cells of a window covered) >= 1 - eps. This is what a shield
   checking a whole plan against every joint and step needs (the union bound on per-cell sets is
   vacuous at 130 cells).
+- ``*_session``: recordings (sessions), not windows, as the exchangeable unit: each calibration
+  recording's own empirical (1 - eps) quantile, then the ceil((R + 1)(1 - delta))-th smallest of the
+  R of them. For a new recording exchangeable with the R: P(its own coverage >= 1 - eps) >= 1 - delta.
+  Windows of one recording overlap and share person and action, so a pooled quantile over windows
+  says nothing per session; a shield runs one session at a time.
 - ``*_binned``: the same with Mondrian bins of the predicted lambda_max (equal-mass edges from the
   calibration data), so the guarantee holds within each bin and survives a test population that is
   more often uncertain than the calibration one. The radius stays a function of C alone.
@@ -37,7 +42,9 @@ COV_FLOOR_M2 = 1e-6  # (1 mm)^2: lambda_max below this is floored, so A stays fi
 SCORE_NAME = "A = ||d||_2 / sqrt(lambda_max(C))"
 ARTEFACT_VERSION = 1
 
-CalibratorKind = Literal["per_cell", "pooled", "max_score", "per_cell_binned", "max_score_binned"]
+CalibratorKind = Literal["per_cell", "pooled", "max_score", "per_cell_binned", "max_score_binned",
+                         "per_cell_session", "max_score_session"]
+SESSION_DELTA = 0.1  # session-level calibrators: P(a new recording's coverage >= 1 - eps) >= 0.9
 
 
 class CalibrationError(ValueError):
@@ -171,6 +178,49 @@ def fit_max_score_weights(scores: np.ndarray, level: float = 0.99) -> np.ndarray
     if not (np.isfinite(q).all() and (q > 0).all()):
         raise CalibrationError("weights need finite positive scores in every cell")
     return q / q.max()
+
+
+def session_quantile(scores: np.ndarray, group: np.ndarray, eps: float, delta: float = SESSION_DELTA) -> float:
+    """ceil((R + 1)(1 - delta))-th smallest of the R per-recording empirical (1 - eps) quantiles.
+
+    Per recording r with n_r valid scores: q_r = the ceil((1 - eps) n_r)-th smallest, so at least a
+    fraction 1 - eps of that recording's scores are <= q_r. q of a new exchangeable recording is
+    <= the returned value with probability >= 1 - delta (the rank raises CalibrationError if R is
+    too small for delta)."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    g = np.asarray(group).ravel()
+    if g.shape != s.shape:
+        raise ValueError(f"group {g.shape} must match scores {s.shape}")
+    keep = ~np.isnan(s)
+    q = []
+    for r in np.unique(g[keep]):
+        v = s[keep & (g == r)]
+        k = max(math.ceil((1 - Fraction(eps)) * v.size), 1)
+        q.append(float(np.partition(v, k - 1)[k - 1]))
+    if not q:
+        raise CalibrationError("no valid calibration score")
+    rank = conformal_rank(len(q), delta)
+    return float(np.partition(np.asarray(q), rank - 1)[rank - 1])
+
+
+def calibrate_per_cell_session(scores: np.ndarray, group: np.ndarray, eps: float,
+                               delta: float = SESSION_DELTA) -> np.ndarray:
+    """Per-(k, j) session-level alpha: each cell's coverage >= 1 - eps in a new recording w.p. >= 1 - delta."""
+    s = _check_scores(scores)
+    out = np.empty(s.shape[1:], dtype=np.float64)
+    for k in range(s.shape[1]):
+        for j in range(s.shape[2]):
+            out[k, j] = session_quantile(s[:, k, j], group, eps, delta)
+    return out
+
+
+def calibrate_max_score_session(scores: np.ndarray, group: np.ndarray, eps: float, weights: np.ndarray | None = None,
+                                delta: float = SESSION_DELTA) -> np.ndarray:
+    """Joint session-level alpha* w: in a new recording, w.p. >= 1 - delta, a fraction >= 1 - eps of its
+    windows has every cell covered."""
+    s = _check_scores(scores)
+    w = np.ones(s.shape[1:]) if weights is None else np.asarray(weights, dtype=np.float64)
+    return session_quantile(window_max_scores(s, w), group, eps, delta) * w
 
 
 def calibrate(scores: np.ndarray, eps: float, kind: CalibratorKind, weights: np.ndarray | None = None) -> np.ndarray:

@@ -18,6 +18,11 @@ from services.motion.dct import dct, dct_matrix, idct
 
 
 
+# The ramp gain is one scalar among ~10^5 weights; Adam moves each by ~lr per step, so the gain
+# is stored / 10 to reach O(1) within the first thousand steps (1,200-step A/B: 0.2 unscaled).
+VELOCITY_GAIN_SCALE = 10.0
+
+
 def covariance_features(covs: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """[B,T,J,3,3] m² + validity [B,T] -> [B,T,6J+1]: scaled log σ per axis, 3 correlations.
 
@@ -110,6 +115,7 @@ class DCTFormer(nn.Module):
         self.num_joints = cfg.num_joints
         self.k_pred = cfg.k_pred
         self.low = cfg.low_tokens
+        self.readout_offset = cfg.readout_offset
         self.sigma_min = cfg.sigma_min_m
         self.offdiag_bound = cfg.offdiag_bound
         self.register_buffer(
@@ -129,6 +135,18 @@ class DCTFormer(nn.Module):
         self.blocks = nn.ModuleList(
             [EncoderBlock(d, cfg.heads, cfg.ff_dim) for _ in range(cfg.blocks)]
         )
+        # Band-limited DCT-II outputs are even about the first predicted frame, so they bend a
+        # constant-velocity ramp there (the 40 ms error floor); the ramp term carries it instead.
+        # Zero-initialised: an untrained model still equals zero velocity.
+        # Off: a non-persistent zero, so checkpoints without the term keep their state_dict keys.
+        self.use_velocity_residual = cfg.velocity_residual
+        self.velocity_gain_scale = VELOCITY_GAIN_SCALE
+        if cfg.velocity_residual:
+            self.velocity_gain = nn.Parameter(torch.zeros(cfg.k_pred))  # one gain per predicted step
+        else:
+            self.register_buffer("velocity_gain", torch.zeros(cfg.k_pred), persistent=False)
+        self.register_buffer("ramp", torch.arange(1, cfg.k_pred + 1, dtype=torch.float32).view(1, -1, 1, 1),
+                             persistent=False)
         self.norm = nn.LayerNorm(d)
         self.mlp_low = _mlp(d, cfg.mlp_hidden)
         self.mlp_high = _mlp(d, cfg.mlp_hidden)
@@ -172,8 +190,10 @@ class DCTFormer(nn.Module):
         h = self.norm(self.trunk(poses, cov_feats))
         h = torch.cat([h[:, : self.low] + self.mlp_low(h[:, : self.low]),
                        h[:, self.low :] + self.mlp_high(h[:, self.low :])], 1)
-        frames = idct(self.out(h), self.dct_in)[:, : self.k_pred]
+        frames = idct(self.out(h), self.dct_in)[:, self.readout_offset : self.readout_offset + self.k_pred]
         mean = frames.reshape(b, self.k_pred, self.num_joints, 3) + last
+        if self.use_velocity_residual:
+            mean = mean + (self.velocity_gain_scale * self.velocity_gain.view(1, -1, 1, 1)) * self.ramp * (poses[:, -1:] - poses[:, -2:-1])
         # Head: detached features + detached displacement/speed cues (decoupled learning).
         hd = h.detach()
         disp = torch.linalg.vector_norm((mean - last).detach(), dim=-1).flatten(1)

@@ -25,6 +25,12 @@ class MotionModelConfig(BaseModel):
     embed_norm: bool = Field(
         True, description="LayerNorm+GELU after the pose embedding (False keeps motion magnitude)"
     )
+    velocity_residual: bool = Field(
+        False, description="add g*(k+1)*(last - previous frame) to the residual, g learnable from 0"
+    )
+    readout_offset: int = Field(
+        0, ge=0, description="first predicted frame's index on the IDCT grid (0: the grid's edge)"
+    )
     canonicalize: bool = Field(
         True, description="translate by last hip centre, rotate yaw (world z-up inputs)"
     )
@@ -37,7 +43,7 @@ class MotionModelConfig(BaseModel):
     def _check(self) -> "MotionModelConfig":
         if self.dct_k > self.k_in:
             raise ValueError(f"dct_k={self.dct_k} must be <= k_in={self.k_in}")
-        if self.k_pred > self.k_in:
+        if self.k_pred + self.readout_offset > self.k_in:
             raise ValueError(f"k_pred={self.k_pred} must be <= k_in={self.k_in} (IDCT readout)")
         if self.low_tokens >= self.dct_k:
             raise ValueError(f"low_tokens={self.low_tokens} must be < dct_k={self.dct_k}")

@@ -19,7 +19,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.motion.model import DCTFormer, WorldPredictor, canonical_frame, covariance_features
+from services.motion.model import (
+    VELOCITY_GAIN_SCALE,
+    DCTFormer,
+    WorldPredictor,
+    canonical_frame,
+    covariance_features,
+)
 from services.motion.slu import Batch, Factor, ModuleReduction
 from shared.joints import JOINT_INDEX
 
@@ -39,9 +45,12 @@ class MotionTrunk(nn.Module):
     ``DCTFormer.trunk`` plus the final LayerNorm without its affine part (parity with the full model
     is tested)."""
 
-    def __init__(self, core: DCTFormer, joints: tuple[int, ...]) -> None:
+    def __init__(self, core: DCTFormer, joints: tuple[int, ...], step: int = 0) -> None:
         super().__init__()
         self.core = core
+        # The optional velocity-residual term is parameter-free here (its gain is not linearised).
+        self.vel_scale = (VELOCITY_GAIN_SCALE * float(core.velocity_gain.detach()[step]) * (step + 1)
+                          if core.use_velocity_residual else 0.0)
         self.canonicalize = core.cfg.canonicalize
         self.hips = core.cfg.hip_joints
         self.eps = core.norm.eps
@@ -55,7 +64,8 @@ class MotionTrunk(nn.Module):
         cc = torch.einsum("bij,btkjl,bml->btkim", rot, covs, rot)
         tokens = c.trunk(pc, covariance_features(cc, valid))
         xhat = F.layer_norm(tokens, (tokens.shape[-1],), eps=self.eps)
-        return xhat, rot, poses[:, -1, self.joints].flatten(1)
+        last, prev = poses[:, -1, self.joints], poses[:, -2, self.joints]
+        return xhat, rot, (last + self.vel_scale * (last - prev)).flatten(1)
 
 
 def _gelu_grad(x: torch.Tensor) -> torch.Tensor:
@@ -90,8 +100,8 @@ class MotionReducedModel:
         named = dict(core.named_parameters())
         self.params = {n: named[n].detach() for n in self.PARAM_NAMES}
         self.low = core.low
-        self.coef = core.dct_in[:, self.step].detach().clone()  # c_n = D[n, step]: IDCT readout weights
-        trunk = MotionTrunk(core, self.joints).eval()
+        self.coef = core.dct_in[:, core.readout_offset + self.step].detach().clone()  # c_n: IDCT readout weights
+        trunk = MotionTrunk(core, self.joints, self.step).eval()
         self.trunk: nn.Module = trunk
         if script:
             try:

@@ -30,6 +30,7 @@ from services.motion.reduced_model import MotionReducedModel
 from services.motion.slu import SluBasis, SluScorer, build_basis, sha256_file
 from services.motion.training.estimated_inputs import simulate_estimated_inputs
 from services.motion.windows import WindowBank, load_sequences
+from shared.artefacts import update_manifest
 
 log = logging.getLogger(__name__)
 DEFAULT_BASIS_PATH = MODELS_DIR / "slu_mot.pt"
@@ -91,6 +92,8 @@ def build(model_path: Path, out: Path, n: int, k: int, s: int | None, seed: int,
     }
     basis = build_basis(rm, batches, k=k, s=s, seed=seed, progress=progress, extra=extra)
     basis.save(out)
+    if out.parent.resolve() == MODELS_DIR.resolve():
+        update_manifest([p for p in (out, out.with_suffix(".json")) if p.is_file()])
     return basis
 
 
@@ -103,6 +106,8 @@ def calibrate(model_path: Path, basis_path: Path, out: Path, n: int, seed: int,
                               calibration=f"{','.join(CAL_SUBJECTS)} deployment windows, n={len(scores)}, "
                                           f"simulate_estimated_inputs seed {seed + 7}")
     thr.save(out)
+    if out.parent.resolve() == MODELS_DIR.resolve():
+        update_manifest([out])
     return thr
 
 

@@ -372,3 +372,51 @@ def test_bench_recording_bootstrap_ci_resamples_whole_recordings() -> None:
     assert lo < 0.85 < 0.9 < hi <= 1.0
     window_ci = stats.binomtest(int(hits.sum()), hits.size).proportion_ci(method="exact")
     assert hi - lo > 3 * (window_ci.high - window_ci.low)
+
+
+# ----------------------------------------------------------------- session-level (recordings exchangeable)
+
+
+def _sessions(rng: np.random.Generator, n_rec: int, per_rec: int) -> tuple[np.ndarray, np.ndarray]:
+    """Hierarchical scores: each recording draws its own difficulty (log-normal scale), its windows
+    are exchangeable within it. Returns (scores [n_rec * per_rec, 2, 2], recording id)."""
+    scale = np.exp(0.3 * rng.normal(size=(n_rec, 1, 1, 1)))
+    s = scale * np.abs(rng.normal(size=(n_rec, per_rec, 2, 2)))
+    return s.reshape(-1, 2, 2), np.repeat(np.arange(n_rec), per_rec)
+
+
+def _recordings_meeting(test: np.ndarray, group: np.ndarray, alpha: np.ndarray, eps: float) -> np.ndarray:
+    """[K, J] fraction of test recordings whose own coverage at alpha is >= 1 - eps."""
+    cov = np.stack([(test[group == r] <= alpha).mean(axis=0) for r in np.unique(group)])
+    return (cov >= 1 - eps).mean(axis=0)
+
+
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_session_calibrator_covers_new_recordings_with_prob_1_minus_delta(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    eps, delta, n_rec = 0.05, 0.1, 28
+    cal, g_cal = _sessions(rng, n_rec, 300)
+    test, g_test = _sessions(rng, 400, 300)
+    alpha = cf.calibrate_per_cell_session(cal, g_cal, eps, delta)
+    frac = _recordings_meeting(test, g_test, alpha, eps)
+    # Given the calibration draw, the fraction of new recordings with q_new <= alpha is
+    # Beta(rank, R + 1 - rank) (continuous scores), + binomial noise over 400 test recordings.
+    rank = cf.conformal_rank(n_rec, delta)
+    lo = stats.beta.ppf(1e-4, rank, n_rec + 1 - rank) - 4 * math.sqrt(0.25 / 400)
+    assert (frac >= lo).all(), (frac, lo)
+    # The paper's pooled-window quantile promises nothing per recording: here about half miss.
+    pooled = _recordings_meeting(test, g_test, cf.calibrate_per_cell(cal, eps), eps)
+    assert (pooled < 0.8).all() and (frac > pooled).all(), (pooled, frac)
+
+
+def test_session_max_score_and_too_few_recordings() -> None:
+    rng = np.random.default_rng(3)
+    cal, g = _sessions(rng, 28, 300)
+    w = np.array([[1.0, 0.5], [0.8, 1.0]])
+    alpha = cf.calibrate_max_score_session(cal, g, 0.05, w, delta=0.1)
+    per_rec = np.array([cf.window_max_scores(cal[g == r], w) for r in range(28)])
+    q = np.sort([np.sort(v)[math.ceil(0.95 * v.size) - 1] for v in per_rec])
+    np.testing.assert_allclose(alpha, q[cf.conformal_rank(28, 0.1) - 1] * w)
+    with pytest.raises(cf.CalibrationError):
+        cf.calibrate_per_cell_session(cal[g < 5], g[g < 5], 0.05, delta=0.1)  # 5 recordings < 9 needed

@@ -6,7 +6,7 @@ import math
 import torch
 
 from services.motion.model_config import MotionModelConfig
-from services.motion.model import DCTFormer, WorldPredictor
+from services.motion.model import VELOCITY_GAIN_SCALE, DCTFormer, WorldPredictor
 
 
 def _inputs(b: int, j: int = 13, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -27,8 +27,9 @@ def _trained_like(cfg: MotionModelConfig) -> DCTFormer:
 
 
 def test_untrained_is_zero_velocity() -> None:
-    for j, canon in ((13, True), (22, False)):
-        model = DCTFormer(MotionModelConfig(num_joints=j, canonicalize=canon)).eval()
+    for j, canon, vres, off in ((13, True, False, 0), (22, False, False, 0), (13, True, True, 2), (22, False, True, 2)):
+        model = DCTFormer(MotionModelConfig(num_joints=j, canonicalize=canon, velocity_residual=vres,
+                                            readout_offset=off)).eval()
         poses, covs, valid = _inputs(4, j)
         mean, sig = WorldPredictor(model)(poses, covs, valid)
         torch.testing.assert_close(mean, poses[:, -1:].expand_as(mean), atol=2e-6, rtol=0)
@@ -84,3 +85,16 @@ def test_extreme_inputs_are_finite() -> None:
         for p, c in cases:
             mean, sig = wp(p, c, valid)
             assert torch.isfinite(mean).all() and torch.isfinite(sig).all()
+
+
+def test_velocity_residual_adds_the_ramp_and_keeps_old_state_dicts() -> None:
+    """s g (k+1) (p_-1 - p_-2) on top of the DCT path; off, the state_dict is the pre-existing one."""
+    cfg_off, cfg_on = MotionModelConfig(), MotionModelConfig(velocity_residual=True)
+    off, on = DCTFormer(cfg_off), DCTFormer(cfg_on)
+    assert "velocity_gain" not in off.state_dict() and "velocity_gain" in on.state_dict()
+    on.load_state_dict({**off.state_dict(), "velocity_gain": torch.full((10,), 0.5)})
+    poses, covs, valid = _inputs(2)
+    m_off = WorldPredictor(off.eval())(poses, covs, valid)[0]
+    m_on = WorldPredictor(on.eval())(poses, covs, valid)[0]
+    ramp = torch.arange(1, 11).view(1, 10, 1, 1)
+    torch.testing.assert_close(m_on - m_off, 0.5 * VELOCITY_GAIN_SCALE * ramp * (poses[:, -1:] - poses[:, -2:-1]), atol=1e-5, rtol=1e-4)

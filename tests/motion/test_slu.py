@@ -193,10 +193,12 @@ def test_artefact_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]
 
 
 # --------------------------------------------------------------------------- the motion model
-def _core(seed: int = 0, tiny: bool = False) -> DCTFormer:
+def _core(seed: int = 0, tiny: bool = False, velocity_residual: bool = False, readout_offset: int = 0) -> DCTFormer:
     torch.manual_seed(seed)
     cfg = (MotionModelConfig(d_model=8, ff_dim=8, mlp_hidden=8, heads=2, blocks=1, head_hidden=8, dct_k=12,
-                             low_tokens=4) if tiny else MotionModelConfig(d_model=32, ff_dim=64, mlp_hidden=48, heads=2))
+                             low_tokens=4) if tiny else MotionModelConfig(d_model=32, ff_dim=64, mlp_hidden=48, heads=2,
+                                                                          velocity_residual=velocity_residual,
+                                                                          readout_offset=readout_offset))
     core = DCTFormer(cfg).eval()
     with torch.no_grad():
         for p in core.parameters():
@@ -212,8 +214,11 @@ def _windows(b: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
     return poses, covs, torch.ones(b, 50)
 
 
-def test_reduced_motion_model_parity_and_analytic_jacobian() -> None:
-    core = _core()
+@pytest.mark.parametrize(("velocity_residual", "readout_offset"), [(False, 0), (True, 0), (False, 2)])
+def test_reduced_motion_model_parity_and_analytic_jacobian(velocity_residual: bool, readout_offset: int) -> None:
+    core = _core(velocity_residual=velocity_residual, readout_offset=readout_offset)
+    if velocity_residual:
+        assert bool((core.velocity_gain != 0).all())  # the ramp term is live in the parity check
     rm = MotionReducedModel(core)
     x = _windows(3, 0)
     batch = rm.prepare(*x)

@@ -115,6 +115,8 @@ def profile(name: str) -> ProfileConfig:
     if name == "deployment":
         return ProfileConfig(
             name="deployment",
+            # The shipped model keeps embed_norm=True; the embed_norm=False retrain (2026-12-17) is
+            # recorded in docs/motion_model.md and was not shipped.
             model=MotionModelConfig(num_joints=13, canonicalize=True, hip_joints=(7, 8)),
             augment=AugmentConfig(time_reversal_p=0.5, mirror_p=0.5, scale_range=(0.92, 1.08)),
             stages=_stages(True, stage1_steps=6000, stage1_minutes=28.0, tail_minutes=(6.0, 8.0)),
@@ -127,7 +129,11 @@ def profile(name: str) -> ProfileConfig:
             # 13.3 / 63.4 mm at 80 / 400 ms against 16.3 / 67.0 with embed_norm=True (same speed);
             # dct_k=50 instead of 25 was worse (17.2 / 68.2) and 1.7x slower per step.
             # 16,000 steps fill the 36-min budget on a quiet machine (~8 steps/s, one thread).
-            model=MotionModelConfig(num_joints=22, canonicalize=False, embed_norm=False),
+            # velocity_residual + readout_offset=2: 1,200-step A/B on S11 (same seed, one thread):
+            # 6.3 / 11.6 / 25.0 / 50.6 / 61.6 mm at 40 / 80 / 160 / 320 / 400 ms against 8.1 / 13.3 /
+            # 26.3 / 51.9 / 63.4 without (offset 2 alone 12.5 at 80 ms; offset 4 13.0; ramp alone 12.0).
+            model=MotionModelConfig(num_joints=22, canonicalize=False, embed_norm=False,
+                                    velocity_residual=True, readout_offset=2),
             augment=AugmentConfig(time_reversal_p=0.5),
             stages=_stages(False, stage1_steps=16000, stage1_minutes=36.0, tail_minutes=(4.0, 5.0)),
             final_stage=3,

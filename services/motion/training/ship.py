@@ -7,7 +7,6 @@ models/motion_deployment_j13_stage1.pt and models/motion_deployment_j13.pt (fina
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -15,6 +14,7 @@ from pathlib import Path
 import torch
 
 from services.motion.training.config import profile
+from shared.artefacts import update_manifest
 from services.motion.training.loop import DEFAULT_RUN_DIR, REPO_ROOT, stage_dir
 
 log = logging.getLogger(__name__)
@@ -39,15 +39,7 @@ def ship(prof_name: str, run_dir: Path = DEFAULT_RUN_DIR, models_dir: Path = MOD
                     "stage": stage, "train_config": cfg, "validation": result}, dst)
         written.append(dst)
         log.info("shipped %s -> %s", src, dst)
-    sums = models_dir / "SHA256SUMS"
-    lines = {}
-    if sums.is_file():
-        for line in sums.read_text().splitlines():
-            digest, name = line.split(maxsplit=1)
-            lines[name.strip()] = digest
-    for path in written:
-        lines[path.name] = hashlib.sha256(path.read_bytes()).hexdigest()
-    sums.write_text("".join(f"{d}  {n}\n" for n, d in sorted(lines.items())))
+    update_manifest(written)
     return written
 
 
