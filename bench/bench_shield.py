@@ -266,14 +266,19 @@ def git_commit() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global LEARNED_CAL
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", default="", help="comma-separated scenario names")
     ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--calibration", default=None,
+                    help=f"conformal set artefact of the learned model (default {LEARNED_CAL.name})")
     ap.add_argument("--sweep-seeds", type=int, default=SWEEP_SEEDS,
                     help=f"seeds of the extra sweep over {', '.join(SWEEP)} (<= 1: none)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.calibration:
+        LEARNED_CAL = Path(args.calibration).resolve()
     cfg = ShieldSettings(v_human=V_MAX)
     names = [s for s in args.only.split(",") if s] or list(SCENARIOS)
     results: dict = {}
