@@ -67,12 +67,12 @@ log = logging.getLogger("bench.shield")
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "shield.json"
 # Set types. "conformal": the learned deployment model (models/motion_deployment_j13.pt, predict on
-# 50 observed frames) with its joint max-score calibration at eps 0.01 from bench/bench_conformal.py,
+# 50 observed frames) with its joint session-level max-score calibration at eps 0.01 (bench_conformal),
 # when both files are there; otherwise (recorded in setup.predictors) the constant-velocity predictor
 # with its max-score calibration. "conformal_cv": the constant-velocity predictor with the paper's
 # per-cell calibrator at eps 0.01, as an extra row. "iso": ISO 13855 balls.
 LEARNED_MODEL = ROOT / "models" / "motion_deployment_j13.pt"
-LEARNED_CAL = ROOT / "models" / "calibration_motion_deployment_j13_maxscore_eps0.01.json"
+LEARNED_CAL = ROOT / "models" / "calibration_motion_deployment_j13_maxscore_session_eps0.01.json"
 CV_MAXSCORE_CAL = ROOT / "models" / "calibration_constant_velocity_maxscore_eps0.01.json"
 CV_PAPER_CAL = ROOT / "models" / "calibration_constant_velocity_paper_eps0.01.json"
 SET_TYPES: dict[str, str] = {"conformal": "learned_or_cv", "iso": "iso", "conformal_cv": "cv_paper"}

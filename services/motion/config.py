@@ -17,7 +17,10 @@ from shared.config import CsvList
 
 _MODELS = Path(__file__).resolve().parents[2] / "models"
 DEFAULT_MODEL = _MODELS / "motion_deployment_j13.pt"
-DEFAULT_CALIBRATION = _MODELS / "calibration_motion_deployment_j13_maxscore_eps0.01_estinputs.json"
+# Session-level max-score sets: the plain max-score quantile under-covered the test subject (S5 per
+# window 98.80 %, a contact in one sprint seed); the session one held (99.23 % estimated inputs,
+# 99.61 % GT; no contact in any shield scenario or seed). bench/results/conformal*.json, shield.json.
+DEFAULT_CALIBRATION = _MODELS / "calibration_motion_deployment_j13_maxscore_session_eps0.01_estinputs.json"
 from shared.reachability import DEPLOYMENT_SPEED
 
 
@@ -48,8 +51,8 @@ class MotionSettings(BaseSettings):
     model_path: str = Field(str(DEFAULT_MODEL), description="learned predictor checkpoint")
     calibration_path: str = Field(str(DEFAULT_CALIBRATION),
                                   description="conformal calibration artefact (mode=conformal); the default is "
-                                              "the joint (max-score) calibration at eps 0.01 of the shipped "
-                                              "model on estimated inputs (what the service sees)")
+                                              "the joint (max-score, session-level) calibration at eps 0.01 of "
+                                              "the shipped model on estimated inputs (what the service sees)")
     cv_window: int = Field(2, ge=2, description="constant velocity: poses in the least-squares window")
     cv_accel_psd: float = Field(0.5, ge=0.0,
                                 description="constant velocity: white-acceleration PSD q (m^2/s^3)")
