@@ -210,13 +210,18 @@ def clopper_pearson(k: int, n: int, conf: float = 0.95) -> list[float]:
 BOOTSTRAP_DRAWS = 2000
 
 
+def _per_recording(hits: np.ndarray, group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per recording: sum of the per-window hit fractions and number of windows."""
+    ids, inv = np.unique(group, return_inverse=True)
+    k = np.bincount(inv, weights=hits.astype(np.float64), minlength=ids.size)
+    return k, np.bincount(inv, minlength=ids.size).astype(np.float64)
+
+
 def recording_bootstrap_ci(hits: np.ndarray, group: np.ndarray, conf: float = 0.95, seed: int = 0) -> list[float]:
     """Percentile CI of a coverage fraction, resampling whole recordings (windows of one recording
     overlap and share the person and action, so they are not independent; recordings are)."""
-    ids, inv = np.unique(group, return_inverse=True)
-    k = np.bincount(inv, weights=hits.astype(np.float64), minlength=ids.size)
-    n = np.bincount(inv, minlength=ids.size).astype(np.float64)
-    draw = np.random.default_rng(seed).integers(0, ids.size, (BOOTSTRAP_DRAWS, ids.size))
+    k, n = _per_recording(hits, group)
+    draw = np.random.default_rng(seed).integers(0, k.size, (BOOTSTRAP_DRAWS, k.size))
     frac = k[draw].sum(1) / n[draw].sum(1)
     a = (1 - conf) / 2
     return np.quantile(frac, [a, 1 - a]).tolist()
@@ -248,13 +253,13 @@ def _metrics(inside: np.ndarray, radii: np.ndarray, extra: dict | None = None,
         "n_windows": windows,
     }
     if group is not None:
-        m["per_cell_coverage_ci95_recordings"] = recording_bootstrap_ci(inside.mean(axis=(1, 2)), group)
-        m["per_window_coverage_ci95_recordings"] = recording_bootstrap_ci(inside.all(axis=(1, 2)), group)
+        cell_hits, win_hits = inside.mean(axis=(1, 2)), inside.all(axis=(1, 2))
+        m["per_cell_coverage_ci95_recordings"] = recording_bootstrap_ci(cell_hits, group)
+        m["per_window_coverage_ci95_recordings"] = recording_bootstrap_ci(win_hits, group)
         eps = (extra or {}).get("epsilon")
         if eps is not None:  # what the session-level rows promise: each recording's own coverage
-            ids = np.unique(group)
-            cell = np.array([inside[group == r].mean() for r in ids])
-            win = np.array([inside[group == r].all(axis=(1, 2)).mean() for r in ids])
+            cell = np.divide(*_per_recording(cell_hits, group))
+            win = np.divide(*_per_recording(win_hits, group))
             m["recordings_cell_coverage_ge_target"] = float((cell >= 1 - eps).mean())
             m["recordings_window_coverage_ge_target"] = float((win >= 1 - eps).mean())
             m["recording_cell_coverage_min"] = float(cell.min())
@@ -382,13 +387,15 @@ def evaluate(model: _Model, cal: dict, test: dict, eps_list: list[float], prefix
                 **base, "calibrator": "per_cell (Mahalanobis score)",
                 "note": "radius columns are the equal-volume sphere radius of each ellipsoid"}, test["group"])
         if artefacts:
+            written = []
             for name, kind, a, w, n, nr, d, e in arts:
                 art = cf.make_artefact(a, epsilon=eps, calibrator=kind, n_windows=n, n_sequences=nr, dt_s=DT,
                                        data=d, protocol=PROTOCOL, model_id=model.name, model_sha256=model.sha256,
                                        weights=w, lambda_edges=e)
                 path = cf.save_calibration(art, MODELS_DIR / f"calibration_{model.slug}_{name}_{tag}{INPUTS_SUFFIX[inputs]}.json")
                 rows[f"{prefix}{name}_{tag}"]["artefact"] = {"path": str(path.relative_to(ROOT)), "id": art.id}
-                update_manifest([path])
+                written.append(path)
+            update_manifest(written)
     return rows
 
 

@@ -14,6 +14,16 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def read_manifest(manifest: Path) -> dict[str, str]:
+    """``sha256sum``-format file -> {file name: hex digest}; empty when the file is absent."""
+    entries: dict[str, str] = {}
+    if manifest.is_file():
+        for line in manifest.read_text().splitlines():
+            digest, name = line.split(maxsplit=1)
+            entries[name.strip()] = digest
+    return entries
+
+
 def update_manifest(paths: list[Path], manifest_name: str = "SHA256SUMS") -> Path:
     """Record the current sha256 of ``paths`` in the ``SHA256SUMS`` beside them (sorted by name);
     every tool that writes into models/ calls this, so the manifest never goes stale."""
@@ -21,11 +31,7 @@ def update_manifest(paths: list[Path], manifest_name: str = "SHA256SUMS") -> Pat
         raise ValueError("no paths")
     folder = Path(paths[0]).parent
     manifest = folder / manifest_name
-    entries: dict[str, str] = {}
-    if manifest.is_file():
-        for line in manifest.read_text().splitlines():
-            digest, name = line.split(maxsplit=1)
-            entries[name.strip()] = digest
+    entries = read_manifest(manifest)
     for p in map(Path, paths):
         if p.parent != folder:
             raise ValueError(f"{p} is not in {folder}")

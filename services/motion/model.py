@@ -193,7 +193,8 @@ class DCTFormer(nn.Module):
         frames = idct(self.out(h), self.dct_in)[:, self.readout_offset : self.readout_offset + self.k_pred]
         mean = frames.reshape(b, self.k_pred, self.num_joints, 3) + last
         if self.use_velocity_residual:
-            mean = mean + (self.velocity_gain_scale * self.velocity_gain.view(1, -1, 1, 1)) * self.ramp * (poses[:, -1:] - poses[:, -2:-1])
+            gain = self.velocity_gain_scale * self.velocity_gain.view(1, -1, 1, 1)
+            mean = mean + gain * self.ramp * (poses[:, -1:] - poses[:, -2:-1])
         # Head: detached features + detached displacement/speed cues (decoupled learning).
         hd = h.detach()
         disp = torch.linalg.vector_norm((mean - last).detach(), dim=-1).flatten(1)

@@ -44,7 +44,8 @@ class MotionModelConfig(BaseModel):
         if self.dct_k > self.k_in:
             raise ValueError(f"dct_k={self.dct_k} must be <= k_in={self.k_in}")
         if self.k_pred + self.readout_offset > self.k_in:
-            raise ValueError(f"k_pred={self.k_pred} must be <= k_in={self.k_in} (IDCT readout)")
+            raise ValueError(f"k_pred + readout_offset = {self.k_pred + self.readout_offset} must be "
+                             f"<= k_in={self.k_in} (IDCT readout)")
         if self.low_tokens >= self.dct_k:
             raise ValueError(f"low_tokens={self.low_tokens} must be < dct_k={self.dct_k}")
         if self.d_model % self.heads:

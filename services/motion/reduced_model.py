@@ -19,13 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.motion.model import (
-    VELOCITY_GAIN_SCALE,
-    DCTFormer,
-    WorldPredictor,
-    canonical_frame,
-    covariance_features,
-)
+from services.motion.model import DCTFormer, WorldPredictor, canonical_frame, covariance_features
 from services.motion.slu import Batch, Factor, ModuleReduction
 from shared.joints import JOINT_INDEX
 
@@ -48,9 +42,9 @@ class MotionTrunk(nn.Module):
     def __init__(self, core: DCTFormer, joints: tuple[int, ...], step: int = 0) -> None:
         super().__init__()
         self.core = core
-        # The optional velocity-residual term is parameter-free here (its gain is not linearised).
-        self.vel_scale = (VELOCITY_GAIN_SCALE * float(core.velocity_gain.detach()[step]) * (step + 1)
-                          if core.use_velocity_residual else 0.0)
+        # The optional velocity-residual term is parameter-free here (its gain is not linearised);
+        # without it the gain is a zero buffer, so the offset is the last pose.
+        self.vel_scale = core.velocity_gain_scale * float(core.velocity_gain.detach()[step]) * (step + 1)
         self.canonicalize = core.cfg.canonicalize
         self.hips = core.cfg.hip_joints
         self.eps = core.norm.eps

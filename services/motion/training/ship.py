@@ -14,8 +14,8 @@ from pathlib import Path
 import torch
 
 from services.motion.training.config import profile
-from shared.artefacts import update_manifest
 from services.motion.training.loop import DEFAULT_RUN_DIR, REPO_ROOT, stage_dir
+from shared.artefacts import update_manifest
 
 log = logging.getLogger(__name__)
 MODELS_DIR = REPO_ROOT / "models"
