@@ -76,13 +76,14 @@ class ProfileConfig(BaseModel):
 
 
 def _stages(
-    with_stage4: bool, stage1_steps: int, stage1_minutes: float, tail_minutes: tuple[float, float]
+    with_stage4: bool, stage1_steps: int, stage1_minutes: float, tail_minutes: tuple[float, float],
+    stage1_lr: float = 1e-3, stage1_batch: int = 256, stage1_eval_every: int = 500,
 ) -> dict[int, StageConfig]:
     stages = {
         1: StageConfig(
             number=1, description="deterministic base predictor: MPJPE + velocity loss, GT inputs",
-            trains="backbone", steps=stage1_steps, lr=1e-3, warmup_steps=300,
-            time_budget_minutes=stage1_minutes,
+            trains="backbone", steps=stage1_steps, lr=stage1_lr, batch_size=stage1_batch, warmup_steps=300,
+            eval_every=stage1_eval_every, time_budget_minutes=stage1_minutes,
         ),
         2: StageConfig(
             number=2, description="uncertainty head only (backbone frozen), Gaussian NLL",
@@ -128,14 +129,21 @@ def profile(name: str) -> ProfileConfig:
             # embed_norm=False: A/B on this CPU (1,200 steps, S11 val, 22 joints, one thread each):
             # 13.3 / 63.4 mm at 80 / 400 ms against 16.3 / 67.0 with embed_norm=True (same speed);
             # dct_k=50 instead of 25 was worse (17.2 / 68.2) and 1.7x slower per step.
-            # 16,000 steps fill the 36-min budget on a quiet machine (~8 steps/s, one thread).
             # velocity_residual + readout_offset=2: 1,200-step A/B on S11 (same seed, one thread):
             # 6.3 / 11.6 / 25.0 / 50.6 / 61.6 mm at 40 / 80 / 160 / 320 / 400 ms against 8.1 / 13.3 /
             # 26.3 / 51.9 / 63.4 without (offset 2 alone 12.5 at 80 ms; offset 4 13.0; ramp alone 12.0).
             model=MotionModelConfig(num_joints=22, canonicalize=False, embed_norm=False,
                                     velocity_residual=True, readout_offset=2),
+            # Stage 1 is compute-bound on this CPU (4x the steps: -7 % at 80 ms on S11), so it uses
+            # both cores (1.6x the samples/s) and the more sample-efficient lr 2e-3 / batch 128:
+            # 8-min A/B on S11 (one thread each, same seed): 10.46 / 56.88 mm at 80 / 400 ms against
+            # 10.84 / 58.63 with lr 1e-3 / batch 256 (lr 2e-3 alone 10.47 / 57.41; batch 128 alone
+            # 10.57 / 57.75; d_model 128 10.78 / 58.32). 44,000 steps x 128 fit the 36-min budget at
+            # ~22-27 steps/s on two threads (29.5 min, 2026-12-17).
             augment=AugmentConfig(time_reversal_p=0.5),
-            stages=_stages(False, stage1_steps=16000, stage1_minutes=36.0, tail_minutes=(4.0, 5.0)),
+            stages=_stages(False, stage1_steps=44000, stage1_minutes=36.0, tail_minutes=(4.0, 5.0),
+                           stage1_lr=2e-3, stage1_batch=128, stage1_eval_every=1000),
             final_stage=3,
+            threads=int(os.environ.get("HRC_TORCH_THREADS", "2")),
         )
     raise ValueError(f"unknown profile {name!r}; use 'deployment' or 'literature'")
