@@ -3,7 +3,8 @@ time-shuffled windows? Offline exploration for bench_ood's extra rows (writes be
 
 Variants (all the local-ensemble projection score ||J||^2 - ||J U||^2, dense U from identity-sketch
 Lanczos over the same S1/S6-S9 GGN windows): readout parameters (the shipped SLU_mot), readout +
-velocity/pose embeddings (generic torch.func path, slower), and the per-sample normalised score
+velocity/pose embeddings (generic torch.func path, slower), the embeddings alone (``pose_embed``,
+``vel+pose_embed``: parameters that see the input before any LayerNorm), and the per-sample normalised score
 (||J||^2 - ||J U||^2) / ||J||^2 (fraction of the Jacobian outside the data-constrained subspace), and
 a different reduced output (log predicted variances, covariance-head parameters). Rows are keyed
 ``<variant>_k<k>`` (rows without the suffix: k = 100); results merge into the json.
@@ -29,13 +30,13 @@ from services.motion.slu_motion import CAL_SUBJECTS, GGN_SUBJECTS, batches_of, e
 OUT = Path(__file__).resolve().parent / "results" / "ood_variants.json"
 
 
-def embed_reduction(core, extra: tuple[str, ...]) -> ModuleReduction:
+def embed_reduction(core, extra: tuple[str, ...], readout: bool = True) -> ModuleReduction:
     wp = WorldPredictor(core.eval()).eval()
     st = reduced_step(core.k_pred)
     sel = list(MotionReducedModel(core, script=False).joints)
-    names = ["core." + n for n in MotionReducedModel.PARAM_NAMES] + ["core." + n for n in extra]
+    names = (["core." + n for n in MotionReducedModel.PARAM_NAMES] if readout else []) + ["core." + n for n in extra]
     return ModuleReduction(wp, lambda out: out[0][:, st, sel].flatten(1), 3 * len(sel), names,
-                           name="readout+" + "+".join(extra))
+                           name=("readout+" if readout else "") + "+".join(extra))
 
 
 def cov_head_reduction(core) -> ModuleReduction:
@@ -72,7 +73,10 @@ def main() -> None:
     variants = {"readout": MotionReducedModel(core), "readout+vel_embed": embed_reduction(core, ("vel_embed.weight", "vel_embed.bias")),
                 "readout+vel+pose_embed": embed_reduction(core, ("vel_embed.weight", "vel_embed.bias",
                                                                  "embed.0.weight", "embed.0.bias")),
-                "cov_head": cov_head_reduction(core)}
+                "cov_head": cov_head_reduction(core),
+                "pose_embed": embed_reduction(core, ("embed.0.weight", "embed.0.bias"), readout=False),
+                "vel+pose_embed": embed_reduction(core, ("vel_embed.weight", "vel_embed.bias", "embed.0.weight",
+                                                         "embed.0.bias"), readout=False)}
     variants = {k: v for k, v in variants.items() if k in args.variants.split(",")}
     for name, rm in variants.items():
         t0 = time.perf_counter()

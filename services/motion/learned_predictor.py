@@ -23,6 +23,9 @@ DEFAULT_MODEL_PATH = MODELS_DIR / "motion_deployment_j13.pt"
 LITERATURE_MODEL_PATH = MODELS_DIR / "motion_literature_j22.pt"
 
 
+NOISE_SHRINK_KEYS = ("velocity_shrink",)
+
+
 class ModelInputError(ValueError):
     """Input poses/covariances have the wrong shape or are not finite."""
 
@@ -31,7 +34,12 @@ def load_model(path: str | os.PathLike[str] = DEFAULT_MODEL_PATH) -> DCTFormer:
     """The eval-mode DCTFormer stored in a shipped (or training) checkpoint."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
     model = DCTFormer(MotionModelConfig(**ckpt["model_config"]))
-    model.load_state_dict(ckpt["model"])
+    state = dict(ckpt["model"])
+    own = model.state_dict()
+    for key in NOISE_SHRINK_KEYS:  # files from before the noise shrinkage: theta = 0, the same model
+        if key in own and key not in state:
+            state[key] = torch.zeros_like(own[key])
+    model.load_state_dict(state)
     return model.eval()
 
 

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.motion.model import DCTFormer, WorldPredictor, canonical_frame, covariance_features
+from services.motion.model import DCTFormer, WorldPredictor, canonical_frame, covariance_features, velocity_noise_shrink
 from services.motion.slu import Batch, Factor, ModuleReduction
 from shared.joints import JOINT_INDEX
 
@@ -45,6 +45,7 @@ class MotionTrunk(nn.Module):
         # The optional velocity-residual term is parameter-free here (its gain is not linearised);
         # without it the gain is a zero buffer, so the offset is the last pose.
         self.vel_scale = core.velocity_gain_scale * float(core.velocity_gain.detach()[step]) * (step + 1)
+        self.step = step
         self.canonicalize = core.cfg.canonicalize
         self.hips = core.cfg.hip_joints
         self.eps = core.norm.eps
@@ -56,10 +57,12 @@ class MotionTrunk(nn.Module):
         origin, rot = canonical_frame(poses, self.canonicalize, self.hips)
         pc = torch.einsum("bij,btkj->btki", rot, poses - origin)
         cc = torch.einsum("bij,btkjl,bml->btkim", rot, covs, rot)
-        tokens = c.trunk(pc, covariance_features(cc, valid))
+        feats = covariance_features(cc, valid)
+        tokens = c.trunk(pc, feats)
         xhat = F.layer_norm(tokens, (tokens.shape[-1],), eps=self.eps)
         last, prev = poses[:, -1, self.joints], poses[:, -2, self.joints]
-        return xhat, rot, (last + self.vel_scale * (last - prev)).flatten(1)
+        shrink = velocity_noise_shrink(feats, c.velocity_shrink.detach(), c.num_joints)[:, self.step, self.joints]
+        return xhat, rot, (last + self.vel_scale * shrink * (last - prev)).flatten(1)
 
 
 def _gelu_grad(x: torch.Tensor) -> torch.Tensor:

@@ -85,7 +85,11 @@ def test_lanczos_top_ritz_values_match_eigh() -> None:
         if abs(r - distinct[-1]) > 1e-4 * ritz[0]:
             distinct.append(r)
     exact = np.sort(np.linalg.eigvalsh(g))[::-1]
-    assert np.allclose(distinct[:5], exact[:5], rtol=1e-5)
+    # Every top-5 eigenvalue has converged to a Ritz value (a half-converged ghost can sit between
+    # them, depending on the CPU's float rounding, so the match is by value, not by position).
+    for e in exact[:5]:
+        assert np.min(np.abs(ritz - e)) <= 1e-5 * e
+    assert ritz[0] <= exact[0] * (1 + 1e-9)
     assert len(distinct) < len(ritz)  # the ghosts the SVD step of sketched_basis has to merge
 
 
@@ -219,6 +223,8 @@ def test_reduced_motion_model_parity_and_analytic_jacobian(velocity_residual: bo
     core = _core(velocity_residual=velocity_residual, readout_offset=readout_offset)
     if velocity_residual:
         assert bool((core.velocity_gain != 0).all())  # the ramp term is live in the parity check
+        with torch.no_grad():
+            core.velocity_shrink[4] = 0.1  # and its noise shrinkage at the reduced step
     rm = MotionReducedModel(core)
     x = _windows(3, 0)
     batch = rm.prepare(*x)

@@ -90,3 +90,16 @@ def test_stage_configs_are_consistent() -> None:
         StageConfig(number=9, description="bad", trains="head", steps=1, nll_weight=0.0)
     with pytest.raises(ValueError):
         profile("nope")
+
+
+def test_noise_shrinkage_trains_only_on_estimated_inputs() -> None:
+    """GT-only stages leave velocity_shrink out (it is not identifiable there, and stages 1-3 stay
+    the model without it); a stage with estimated inputs trains it."""
+    model = DCTFormer(MotionModelConfig(velocity_residual=True))
+    gt_only = profile("deployment").stages[3]
+    mixed = profile("deployment").stages[4]
+    assert gt_only.estimated_input_fraction == 0 and mixed.estimated_input_fraction > 0
+    assert all(p is not model.velocity_shrink for p in _trainable(model, gt_only))
+    assert not model.velocity_shrink.requires_grad
+    assert any(p is model.velocity_shrink for p in _trainable(model, mixed))
+    assert model.velocity_shrink.requires_grad
