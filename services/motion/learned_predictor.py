@@ -23,9 +23,6 @@ DEFAULT_MODEL_PATH = MODELS_DIR / "motion_deployment_j13.pt"
 LITERATURE_MODEL_PATH = MODELS_DIR / "motion_literature_j22.pt"
 
 
-NOISE_SHRINK_KEYS = ("velocity_shrink",)
-
-
 class ModelInputError(ValueError):
     """Input poses/covariances have the wrong shape or are not finite."""
 
@@ -35,10 +32,8 @@ def load_model(path: str | os.PathLike[str] = DEFAULT_MODEL_PATH) -> DCTFormer:
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
     model = DCTFormer(MotionModelConfig(**ckpt["model_config"]))
     state = dict(ckpt["model"])
-    own = model.state_dict()
-    for key in NOISE_SHRINK_KEYS:  # files from before the noise shrinkage: theta = 0, the same model
-        if key in own and key not in state:
-            state[key] = torch.zeros_like(own[key])
+    if model.cfg.velocity_residual:  # files from before the noise shrinkage: theta = 0, the same model
+        state.setdefault("velocity_shrink", torch.zeros(model.cfg.k_pred))
     model.load_state_dict(state)
     return model.eval()
 

@@ -21,11 +21,6 @@ from services.motion.dct import dct, dct_matrix, idct
 # The ramp gain is one scalar among ~10^5 weights; Adam moves each by ~lr per step, so the gain
 # is stored / 10 to reach O(1) within the first thousand steps (1,200-step A/B: 0.2 unscaled).
 VELOCITY_GAIN_SCALE = 10.0
-# Noise shrinkage of the ramp's finite difference (a Wiener factor 1 / (1 + nu_k s_j / S_REF)):
-# s_j = per-axis variance of p_-1 - p_-2 from the input covariances beyond S_REF, S_REF = that of
-# two frames at 7 mm sigma (the nominal GT input); nu_k = SHRINK_SCALE * max(theta_k, 0), theta_k
-# from 0 (no shrink).
-# (TorchScript reads no module globals: the numbers sit in the function.)
 
 
 def covariance_features(covs: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -46,23 +41,25 @@ def covariance_features(covs: torch.Tensor, valid: torch.Tensor) -> torch.Tensor
     return torch.cat([feats, valid.unsqueeze(-1).to(feats.dtype)], -1)
 
 
-def velocity_noise_shrink(cov_feats: torch.Tensor, theta: torch.Tensor, num_joints: int) -> torch.Tensor:
-    """cov_feats [B,T,6J+1], theta [K] -> factor [B,K,J,1] in (0, 1] for the ramp term.
+def velocity_noise_shrink(cov_feats: torch.Tensor, theta: torch.Tensor, num_joints: int,
+                          nominal_sigma_m: float) -> torch.Tensor:
+    """cov_feats [B,T,6J+1], theta [K] -> Wiener factor 1 / (1 + nu_k (s_j - S_REF)_+ / S_REF)
+    [B,K,J,1] in (0, 1] for the ramp term; s_j = per-axis variance of p_-1 - p_-2 from the input
+    covariances, S_REF = that of two frames at the nominal (GT-input) sigma, nu_k = 10 max(theta_k, 0).
 
     Why: the ramp extrapolates p_-1 - p_-2, the noisiest velocity estimate; with estimated
     (triangulated) inputs its noise grows with the step. Shrinking it by the input variance the
     covariances state lets one model keep the full ramp on clean inputs and damp it on noisy ones
     (theta = 0: factor exactly 1, the model without shrinkage)."""
-    shrink_ref_m2 = 2.0 * 0.007 * 0.007  # S_REF
-    shrink_scale = 10.0  # SHRINK_SCALE
-    log_sigma_span = 6.907755278982137  # log(1 m / 1 mm): the range covariance_features maps to [-1, 1]
+    shrink_ref_m2 = 2.0 * nominal_sigma_m * nominal_sigma_m
+    log_sigma_span = 6.907755278982137  # as in covariance_features (TorchScript reads no module globals)
     b = cov_feats.shape[0]
     logsig = cov_feats[:, -2:, : 6 * num_joints].reshape(b, 2, num_joints, 6)[..., :3]
     var = torch.exp((logsig - 1.0) * log_sigma_span)  # σ² per axis (m²), from the features' log σ
     # Per-axis variance of the finite difference beyond that of the nominal input (GT inputs carry
     # the nominal 7 mm: no shrinkage there, whatever theta).
     s = (var.sum(1).mean(-1) - shrink_ref_m2).clamp(min=0.0)  # [B, J]
-    nu = shrink_scale * theta.clamp(min=0.0)
+    nu = 10.0 * theta.clamp(min=0.0)  # scaled like VELOCITY_GAIN_SCALE: O(1) within ~1,000 Adam steps
     return (1.0 / (1.0 + nu.view(1, -1, 1) * (s / shrink_ref_m2).unsqueeze(1))).unsqueeze(-1)
 
 
@@ -166,6 +163,7 @@ class DCTFormer(nn.Module):
         # Off: a non-persistent zero, so checkpoints without the term keep their state_dict keys.
         self.use_velocity_residual = cfg.velocity_residual
         self.velocity_gain_scale = VELOCITY_GAIN_SCALE
+        self.nominal_input_sigma = cfg.nominal_input_sigma_m
         if cfg.velocity_residual:
             self.velocity_gain = nn.Parameter(torch.zeros(cfg.k_pred))  # one gain per predicted step
             # Trained only where inputs are noisy (stage 4; training/loop.py); files without it load as 0.
@@ -222,7 +220,8 @@ class DCTFormer(nn.Module):
         mean = frames.reshape(b, self.k_pred, self.num_joints, 3) + last
         if self.use_velocity_residual:
             gain = self.velocity_gain_scale * self.velocity_gain.view(1, -1, 1, 1)
-            shrink = velocity_noise_shrink(cov_feats, self.velocity_shrink, self.num_joints)
+            shrink = velocity_noise_shrink(cov_feats, self.velocity_shrink, self.num_joints,
+                                           self.nominal_input_sigma)
             mean = mean + gain * shrink * self.ramp * (poses[:, -1:] - poses[:, -2:-1])
         # Head: detached features + detached displacement/speed cues (decoupled learning).
         hd = h.detach()

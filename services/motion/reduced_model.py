@@ -61,7 +61,8 @@ class MotionTrunk(nn.Module):
         tokens = c.trunk(pc, feats)
         xhat = F.layer_norm(tokens, (tokens.shape[-1],), eps=self.eps)
         last, prev = poses[:, -1, self.joints], poses[:, -2, self.joints]
-        shrink = velocity_noise_shrink(feats, c.velocity_shrink.detach(), c.num_joints)[:, self.step, self.joints]
+        shrink = velocity_noise_shrink(feats, c.velocity_shrink.detach(), c.num_joints,
+                                       c.nominal_input_sigma)[:, self.step, self.joints]
         return xhat, rot, (last + self.vel_scale * shrink * (last - prev)).flatten(1)
 
 

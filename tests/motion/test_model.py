@@ -113,9 +113,9 @@ def test_velocity_noise_shrink_damps_the_ramp_on_noisy_inputs_only_when_trained(
     clean = covariance_features(eye * 0.007 ** 2, valid)
     noisy = covariance_features(eye * 0.03 ** 2, valid)
     zero = torch.zeros(10)
-    assert torch.equal(velocity_noise_shrink(noisy, zero, j), torch.ones(b, 10, j, 1))
+    assert torch.equal(velocity_noise_shrink(noisy, zero, j, 0.007), torch.ones(b, 10, j, 1))
     theta = torch.full((10,), 0.1)  # nu = 1
-    f_clean, f_noisy = velocity_noise_shrink(clean, theta, j), velocity_noise_shrink(noisy, theta, j)
+    f_clean, f_noisy = velocity_noise_shrink(clean, theta, j, 0.007), velocity_noise_shrink(noisy, theta, j, 0.007)
     # The nominal (GT) input is never shrunk; beyond it the factor is 1 / (1 + nu (s - S_REF) / S_REF).
     torch.testing.assert_close(f_clean, torch.ones_like(f_clean), rtol=1e-4, atol=1e-6)
     excess = (2 * 0.03 ** 2 - 2 * 0.007 ** 2) / (2 * 0.007 ** 2)

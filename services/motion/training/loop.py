@@ -15,7 +15,6 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from services.motion.learned_predictor import NOISE_SHRINK_KEYS
 from services.motion.model import DCTFormer, canonical_frame, covariance_features
 from services.motion.training import losses
 from services.motion.training.config import ProfileConfig, StageConfig, profile
@@ -150,8 +149,7 @@ def _trainable(model: DCTFormer, st: StageConfig) -> list[torch.nn.Parameter]:
     else:
         params = list(model.parameters())
     if st.estimated_input_fraction == 0:  # the noise shrinkage is only identifiable on noisy inputs
-        shrink = {id(getattr(model, k)) for k in NOISE_SHRINK_KEYS if isinstance(getattr(model, k, None), torch.nn.Parameter)}
-        params = [p for p in params if id(p) not in shrink]
+        params = [p for p in params if p is not model.velocity_shrink]
     keep = {id(p) for p in params}
     for p in model.parameters():
         p.requires_grad_(id(p) in keep)
