@@ -34,7 +34,7 @@ def _run(model: DCTFormer, st: StageConfig, steps: int, windows: torch.Tensor) -
         opt.zero_grad()
         loss.backward()
         opt.step()
-        out.append(float(loss))
+        out.append(float(loss.detach()))
     return out
 
 
@@ -56,7 +56,8 @@ def test_overfit_tiny_batch() -> None:
     torch.manual_seed(0)
     model = DCTFormer(MotionModelConfig())
     w = _windows()
-    st = profile("deployment").stages[1]
+    # GT inputs only: the deployment stage 1 also draws estimated inputs, which a tiny batch cannot memorise.
+    st = profile("deployment").stages[1].model_copy(update={"estimated_input_fraction": 0.0})
     zero_vel = float(losses.mpjpe(w[:, 49:50].expand(-1, 10, -1, -1), w[:, 50:]))
     _run(model, st, 200, w)
     model.eval()
@@ -72,6 +73,7 @@ def test_overfit_tiny_batch() -> None:
 def test_same_seed_same_losses() -> None:
     w = _windows(8)
     st = profile("deployment").stages[1]
+    assert st.estimated_input_fraction > 0  # the simulated estimated inputs are seeded too
     runs = []
     for _ in range(2):
         torch.manual_seed(3)
@@ -96,8 +98,8 @@ def test_noise_shrinkage_trains_only_on_estimated_inputs() -> None:
     """GT-only stages leave velocity_shrink out (it is not identifiable there, and stages 1-3 stay
     the model without it); a stage with estimated inputs trains it."""
     model = DCTFormer(MotionModelConfig(velocity_residual=True))
-    gt_only = profile("deployment").stages[3]
-    mixed = profile("deployment").stages[4]
+    gt_only = profile("literature").stages[3]
+    mixed = profile("deployment").stages[3]
     assert gt_only.estimated_input_fraction == 0 and mixed.estimated_input_fraction > 0
     assert all(p is not model.velocity_shrink for p in _trainable(model, gt_only))
     assert not model.velocity_shrink.requires_grad

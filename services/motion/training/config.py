@@ -1,8 +1,8 @@
 """Training configuration: one pydantic model per stage, stages as data, two profiles.
 
 Profiles: ``deployment`` (J=13, world coordinates; stages 1-4) and ``literature`` (J=22, root
-removed; stages 1-3). Steps/batches sized for the 2-core CPU (motion_model.md §3) at
-≈ 1,300 samples/s on one thread. The machine is shared, and under load throughput halves, so
+removed; stages 1-3). Steps/batches sized for the 2-core CPU (motion_model.md §3); both profiles
+train on two threads (HRC_TORCH_THREADS). The machine is shared, and under load throughput halves, so
 every stage also has a wall-clock budget: the LR/λ schedules run on progress
 p = max(step/steps, minutes/budget) and the stage ends at p = 1. On a quiet machine the step
 count binds (bit-reproducible); under contention the budget binds (fewer, annealed steps).
@@ -78,12 +78,18 @@ class ProfileConfig(BaseModel):
 def _stages(
     with_stage4: bool, stage1_steps: int, stage1_minutes: float, tail_minutes: tuple[float, float],
     stage1_lr: float = 1e-3, stage1_batch: int = 256, stage1_eval_every: int = 500,
+    stage1_estimated_fraction: float = 0.0, stage3_estimated_fraction: float = 0.0,
 ) -> dict[int, StageConfig]:
+    def inputs(fraction: float) -> str:
+        return "GT inputs" if fraction == 0 else f"{fraction:.0%} of each batch estimated inputs"
+
     stages = {
         1: StageConfig(
-            number=1, description="deterministic base predictor: MPJPE + velocity loss, GT inputs",
+            number=1,
+            description=f"deterministic base predictor: MPJPE + velocity loss, {inputs(stage1_estimated_fraction)}",
             trains="backbone", steps=stage1_steps, lr=stage1_lr, batch_size=stage1_batch, warmup_steps=300,
             eval_every=stage1_eval_every, time_budget_minutes=stage1_minutes,
+            estimated_input_fraction=stage1_estimated_fraction,
         ),
         2: StageConfig(
             number=2, description="uncertainty head only (backbone frozen), Gaussian NLL",
@@ -93,10 +99,12 @@ def _stages(
             time_budget_minutes=tail_minutes[0],
         ),
         3: StageConfig(
-            number=3, description="end to end, NLL + λ·L1(mm), λ 1 -> 0.1",
+            number=3,
+            description=f"end to end, NLL + λ·L1(mm), λ 1 -> 0.1, {inputs(stage3_estimated_fraction)}",
             trains="all", init_from_stage=2, steps=1500, lr=2e-4, warmup_steps=100,
             nll_weight=1.0, pose_loss="l1_mm", pose_weight_start=1.0, pose_weight_end=0.1,
-            velocity_weight=0.0, select_by="nll", eval_every=250,
+            velocity_weight=0.0, estimated_input_fraction=stage3_estimated_fraction,
+            select_by="nll", eval_every=250,
             time_budget_minutes=tail_minutes[1],
         ),
     }
@@ -116,12 +124,21 @@ def profile(name: str) -> ProfileConfig:
     if name == "deployment":
         return ProfileConfig(
             name="deployment",
-            # The shipped model keeps embed_norm=True; the embed_norm=False retrain (2026-12-17) is
-            # recorded in docs/motion_model.md and was not shipped.
-            model=MotionModelConfig(num_joints=13, canonicalize=True, hip_joints=(7, 8)),
+            # embed_norm=True kept (the embed_norm=False retrain is in docs/motion_model.md). The
+            # literature profile's velocity ramp + readout offset make a sharp model that is not robust
+            # to triangulated inputs when stage 1 sees GT only (S11 estimated-input MPJPE 111.6 mm);
+            # with half of each stage-1 batch through the estimated-input simulation (which halves
+            # the step rate: 13,000 x 128 in the 26-min budget on two threads) it is both sharper and
+            # more robust than the previous GT-only model (S11 final 25.7 / 64.9 mm GT / estimated
+            # against 30.5 / 67.1; docs/motion_model.md).
+            model=MotionModelConfig(num_joints=13, canonicalize=True, hip_joints=(7, 8),
+                                    velocity_residual=True, readout_offset=2),
             augment=AugmentConfig(time_reversal_p=0.5, mirror_p=0.5, scale_range=(0.92, 1.08)),
-            stages=_stages(True, stage1_steps=6000, stage1_minutes=28.0, tail_minutes=(6.0, 8.0)),
+            stages=_stages(True, stage1_steps=13000, stage1_minutes=26.0, tail_minutes=(6.0, 8.0),
+                           stage1_lr=2e-3, stage1_batch=128, stage1_eval_every=1000,
+                           stage1_estimated_fraction=0.5, stage3_estimated_fraction=0.5),
             final_stage=4,
+            threads=int(os.environ.get("HRC_TORCH_THREADS", "2")),
         )
     if name == "literature":
         return ProfileConfig(

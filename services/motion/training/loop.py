@@ -294,7 +294,8 @@ def run_stage(
             opt.step()
             step += 1
             bar.update(1)
-            bar.set_postfix(refresh=False, loss=f"{float(loss):.4f}", **{k: f"{v:.4f}" for k, v in parts.items()})
+            bar.set_postfix(refresh=False, loss=f"{float(loss.detach()):.4f}",
+                            **{k: f"{v:.4f}" for k, v in parts.items()})
             done = progress() >= 1.0
             if step % st.eval_every == 0 or done:
                 metrics = evaluate(model, valid, st.estimated_input_fraction)
