@@ -3,7 +3,7 @@ state on a fine grid straight from the definition (newest command wins; void aft
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from deploy.probe import first_moving, first_stop, timeline
@@ -35,9 +35,12 @@ def _build(xs: list[tuple[float, str, float]]) -> list[dict]:
 
 @settings(max_examples=150, deadline=None)
 @given(commands, st.floats(0.0, 1.0))
+@example(_build([(0.0497, "CONTINUE", 0.0), (0.004, "CONTINUE", 0.0), (0.004, "CONTINUE", 0.0), (0.004, "CONTINUE", 0.0),
+                 (0.006, "CONTINUE", 0.0), (0.004, "CONTINUE", 0.031)]), 0.0719054)  # expired 0.1 ms before a command
 def test_first_stop_matches_brute_force(cmds: list[dict], after: float) -> None:
     end = cmds[-1]["t"] + 0.1
-    grid = np.arange(round(after, 3), end, GRID)
+    # from ``after`` itself: a grid rounded to the ms could start past a sub-ms STOP span right at ``after``
+    grid = np.arange(after, end, GRID)
     stopped = [g for g in grid if _state_at(cmds, g + 1e-9) == "STOP" and g >= cmds[0]["t"]]
     got = first_stop(timeline(cmds, end), after)
     if not stopped:
