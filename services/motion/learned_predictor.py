@@ -31,10 +31,7 @@ def load_model(path: str | os.PathLike[str] = DEFAULT_MODEL_PATH) -> DCTFormer:
     """The eval-mode DCTFormer stored in a shipped (or training) checkpoint."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
     model = DCTFormer(MotionModelConfig(**ckpt["model_config"]))
-    state = dict(ckpt["model"])
-    if model.cfg.velocity_residual:  # files from before the noise shrinkage: theta = 0, the same model
-        state.setdefault("velocity_shrink", torch.zeros(model.cfg.k_pred))
-    model.load_state_dict(state)
+    model.load_state_dict(ckpt["model"])
     return model.eval()
 
 

@@ -63,6 +63,10 @@ def velocity_noise_shrink(cov_feats: torch.Tensor, theta: torch.Tensor, num_join
     return (1.0 / (1.0 + nu.view(1, -1, 1) * (s / shrink_ref_m2).unsqueeze(1))).unsqueeze(-1)
 
 
+def _zero_velocity_shrink_if_absent(module: nn.Module, state_dict: dict, prefix: str, *_: object) -> None:
+    state_dict.setdefault(prefix + "velocity_shrink", torch.zeros_like(module.velocity_shrink))
+
+
 def yaw_frame(poses: torch.Tensor, hips: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """Origin [B,1,1,3] (last hip centre) and rotation R [B,3,3] putting the last hip vector on +x.
 
@@ -166,8 +170,10 @@ class DCTFormer(nn.Module):
         self.nominal_input_sigma = cfg.nominal_input_sigma_m
         if cfg.velocity_residual:
             self.velocity_gain = nn.Parameter(torch.zeros(cfg.k_pred))  # one gain per predicted step
-            # Trained only where inputs are noisy (stage 4; training/loop.py); files without it load as 0.
+            # Trained only in stages with estimated inputs (training/loop.py); state dicts from before
+            # it load with theta = 0, exactly the model they were trained as.
             self.velocity_shrink = nn.Parameter(torch.zeros(cfg.k_pred))
+            self.register_load_state_dict_pre_hook(_zero_velocity_shrink_if_absent)
         else:
             self.register_buffer("velocity_gain", torch.zeros(cfg.k_pred), persistent=False)
             self.register_buffer("velocity_shrink", torch.zeros(cfg.k_pred), persistent=False)

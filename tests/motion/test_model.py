@@ -94,7 +94,7 @@ def test_velocity_residual_adds_the_ramp_and_keeps_old_state_dicts() -> None:
     cfg_off, cfg_on = MotionModelConfig(), MotionModelConfig(velocity_residual=True)
     off, on = DCTFormer(cfg_off), DCTFormer(cfg_on)
     assert "velocity_gain" not in off.state_dict() and "velocity_gain" in on.state_dict()
-    on.load_state_dict({**off.state_dict(), "velocity_gain": torch.full((10,), 0.5), "velocity_shrink": torch.zeros(10)})
+    on.load_state_dict({**off.state_dict(), "velocity_gain": torch.full((10,), 0.5)})  # no velocity_shrink: loads as 0
     poses, covs, valid = _inputs(2)
     m_off = WorldPredictor(off.eval())(poses, covs, valid)[0]
     m_on = WorldPredictor(on.eval())(poses, covs, valid)[0]

@@ -95,8 +95,8 @@ def test_stage_configs_are_consistent() -> None:
 
 
 def test_noise_shrinkage_trains_only_on_estimated_inputs() -> None:
-    """GT-only stages leave velocity_shrink out (it is not identifiable there, and stages 1-3 stay
-    the model without it); a stage with estimated inputs trains it."""
+    """GT-only stages leave velocity_shrink out (it is not identifiable there, and they stay the
+    model without it); a stage with estimated inputs trains it."""
     model = DCTFormer(MotionModelConfig(velocity_residual=True))
     gt_only = profile("literature").stages[3]
     mixed = profile("deployment").stages[3]

@@ -127,10 +127,10 @@ def profile(name: str) -> ProfileConfig:
             # embed_norm=True kept (the embed_norm=False retrain is in docs/motion_model.md). The
             # literature profile's velocity ramp + readout offset make a sharp model that is not robust
             # to triangulated inputs when stage 1 sees GT only (S11 estimated-input MPJPE 111.6 mm);
-            # with half of each stage-1 batch through the estimated-input simulation (which halves
-            # the step rate: 13,000 x 128 in the 26-min budget on two threads) it is both sharper and
-            # more robust than the previous GT-only model (S11 final 25.7 / 64.9 mm GT / estimated
-            # against 30.5 / 67.1; docs/motion_model.md).
+            # with half of each stage-1 and stage-3 batch through the estimated-input simulation
+            # (which halves the step rate: 13,000 x 128 in the 26-min budget on two threads) it is
+            # both sharper and more robust than the previous GT-only model (S11 final 26.5 / 60.3 mm
+            # GT / estimated against 30.5 / 67.1; docs/motion_model.md).
             model=MotionModelConfig(num_joints=13, canonicalize=True, hip_joints=(7, 8),
                                     velocity_residual=True, readout_offset=2),
             augment=AugmentConfig(time_reversal_p=0.5, mirror_p=0.5, scale_range=(0.92, 1.08)),
