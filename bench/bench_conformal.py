@@ -9,6 +9,9 @@ Main predictor: models/motion_deployment_j13.pt, else (file missing) the constan
 
 Rows (all through the same sphere-set code path: centre, radius, ball membership):
 - ``paper_eps*``: the paper's per-(k, j) calibrator (per-cell guarantee);
+- ``scaled_session_eps*``: the same alpha times one scale calibrated with S11's recordings as the
+  exchangeable unit (leave one recording out), so that a new recording's fraction of covered cells
+  is >= 1 - eps w.p. >= 0.9: the per-cell row that survives the S11 -> S5 shift;
 - ``maxscore_eps*``: per-window max-score calibrator with per-(k, j) weights fitted on one half of
   the S11 recordings and alpha* calibrated on the other half (joint guarantee over 13 x 10 cells);
 - ``maxscore_unweighted_eps*`` (w = 1, all of S11), ``pooled_eps0.01``, ``ellipsoid_eps0.01``
@@ -354,6 +357,14 @@ def evaluate(model: _Model, cal: dict, test: dict, eps_list: list[float], prefix
         arts.append(("maxscore", "max_score", alpha_w, weights, n_half, rec_half, data_w, None))
         # Session-level rows: recordings as the exchangeable unit (services/motion/conformal.py).
         sess = {"delta": cf.SESSION_DELTA}
+        scale = cf.session_scale(a_cal, cal["group"], eps)
+        alpha_c = alpha * scale
+        rows[f"{prefix}scaled_session_{tag}"] = _sphere_row(test, alpha_c, {
+            **base, **sess, "calibrator": f"per_cell_session_scaled (paper's per-cell alpha x {scale:.4f}: rank "
+            f"{cf.conformal_rank(n_rec, cf.SESSION_DELTA)} of the {n_rec} leave-one-recording-out scales)",
+            "session_scale": scale, "alpha_mean": float(alpha_c.mean())})
+        arts.append(("scaled_session", "per_cell_session_scaled", alpha_c, None, n_cal, n_rec,
+                     {**data, "delta": cf.SESSION_DELTA, "session_scale": scale}, None))
         alpha_s = cf.calibrate_per_cell_session(a_cal, cal["group"], eps)
         rows[f"{prefix}session_{tag}"] = _sphere_row(test, alpha_s, {
             **base, **sess, "calibrator": f"per_cell_session (per-recording quantiles, rank "
@@ -536,8 +547,8 @@ def main(argv: list[str] | None = None) -> int:
     rows[main]["aci_monitor"] = aci_replay(test_main, np.asarray(rows[main]["_alpha"]), 0.01)
     for row in rows.values():
         row.pop("_alpha", None)
-    order = ["paper_eps0.01", "maxscore_eps0.01", "session_eps0.01", "maxscore_session_eps0.01",
-             "paper_eps0.001", "maxscore_eps0.001", "session_eps0.001", "maxscore_session_eps0.001", "iso_1.6", "iso_2.0"]
+    order = ["paper_eps0.01", "scaled_session_eps0.01", "maxscore_eps0.01", "session_eps0.01", "maxscore_session_eps0.01",
+             "paper_eps0.001", "scaled_session_eps0.001", "maxscore_eps0.001", "session_eps0.001", "maxscore_session_eps0.001", "iso_1.6", "iso_2.0"]
     rows = {k: rows[k] for k in order if k in rows} | {k: v for k, v in rows.items() if k not in order}
     result = {
         "protocol": {"calibration": CAL_SUBJECT, "test": TEST_SUBJECT, "coordinates": "world, z up, metres",

@@ -15,6 +15,13 @@ it inherits whatever guarantee alpha was calibrated for:
   R of them. For a new recording exchangeable with the R: P(its own coverage >= 1 - eps) >= 1 - delta.
   Windows of one recording overlap and share person and action, so a pooled quantile over windows
   says nothing per session; a shield runs one session at a time.
+- ``per_cell_session_scaled``: the paper's per-(k, j) alpha times one scale c, c calibrated with
+  recordings as the unit on what Table II measures, the fraction of a recording's cells covered.
+  Leave-one-recording-out: c_r = the smallest scale at which recording r covers >= 1 - eps of its
+  cells under the alpha of the other R - 1 recordings; c = the ceil((R + 1)(1 - delta))-th smallest
+  c_r. P(a new recording's cell coverage >= 1 - eps) >= 1 - delta nominally, >= 1 - 2 delta in the
+  worst case (jackknife+, Barber et al. 2021). Asks one number of the session instead of one per cell,
+  so it is far smaller than ``per_cell_session``.
 - ``*_binned``: the same with Mondrian bins of the predicted lambda_max (equal-mass edges from the
   calibration data), so the guarantee holds within each bin and survives a test population that is
   more often uncertain than the calibration one. The radius stays a function of C alone.
@@ -43,7 +50,7 @@ SCORE_NAME = "A = ||d||_2 / sqrt(lambda_max(C))"
 ARTEFACT_VERSION = 1
 
 CalibratorKind = Literal["per_cell", "pooled", "max_score", "per_cell_binned", "max_score_binned",
-                         "per_cell_session", "max_score_session"]
+                         "per_cell_session", "max_score_session", "per_cell_session_scaled"]
 SESSION_DELTA = 0.1  # session-level calibrators: P(a new recording's coverage >= 1 - eps) >= 0.9
 
 
@@ -212,6 +219,38 @@ def calibrate_per_cell_session(scores: np.ndarray, group: np.ndarray, eps: float
         for j in range(s.shape[2]):
             out[k, j] = session_quantile(s[:, k, j], group, eps, delta)
     return out
+
+
+def session_scale(scores: np.ndarray, group: np.ndarray, eps: float, delta: float = SESSION_DELTA) -> float:
+    """Session-level scale c of the paper's per-cell alpha (see ``per_cell_session_scaled`` above).
+
+    Per recording r: ratio = A / alpha_(-r) over its valid cells, alpha_(-r) the per-cell alpha of the
+    other recordings; c_r = the ceil((1 - eps) n_r)-th smallest ratio (cells covered at c iff ratio <= c)."""
+    s = _check_scores(scores)
+    g = np.asarray(group).ravel()
+    if g.shape != s.shape[:1]:
+        raise ValueError(f"group {g.shape} must have one entry per window ({s.shape[0]})")
+    ids = np.unique(g)
+    rank = conformal_rank(len(ids), delta)  # fails early if R is too small for delta
+    c = []
+    for r in ids:
+        mine = g == r
+        ratio = (s[mine] / calibrate_per_cell(s[~mine], eps)).ravel()
+        ratio = ratio[~np.isnan(ratio)]
+        if ratio.size == 0:
+            continue
+        k = max(math.ceil((1 - Fraction(eps)) * ratio.size), 1)
+        c.append(float(np.partition(ratio, k - 1)[k - 1]))
+    if len(c) < len(ids):
+        rank = conformal_rank(len(c), delta)
+    return float(np.partition(np.asarray(c), rank - 1)[rank - 1])
+
+
+def calibrate_per_cell_session_scaled(scores: np.ndarray, group: np.ndarray, eps: float,
+                                      delta: float = SESSION_DELTA) -> np.ndarray:
+    """alpha[k, j] = c * (paper's per-cell alpha on all recordings), c = ``session_scale``: the
+    fraction of a new recording's cells covered is >= 1 - eps w.p. >= 1 - delta (nominal)."""
+    return calibrate_per_cell(scores, eps) * session_scale(scores, group, eps, delta)
 
 
 def calibrate_max_score_session(scores: np.ndarray, group: np.ndarray, eps: float, weights: np.ndarray | None = None,

@@ -428,3 +428,51 @@ def test_session_max_score_and_too_few_recordings() -> None:
     np.testing.assert_allclose(alpha, q[cf.conformal_rank(28, 0.1) - 1] * w)
     with pytest.raises(cf.CalibrationError):
         cf.calibrate_per_cell_session(cal[g < 5], g[g < 5], 0.05, delta=0.1)  # 5 recordings < 9 needed
+
+
+def _recordings_cell_coverage_meeting(test: np.ndarray, group: np.ndarray, alpha: np.ndarray, eps: float) -> float:
+    """Fraction of test recordings whose fraction of covered cells (all windows, steps, joints) >= 1 - eps."""
+    cov = np.array([(test[group == r] <= alpha).mean() for r in np.unique(group)])
+    return float((cov >= 1 - eps).mean())
+
+
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_scaled_session_calibrator_covers_new_recordings_cells(seed: int) -> None:
+    """Per-cell alpha times the session scale: a new recording's cell coverage >= 1 - eps for a
+    fraction of new recordings no lower than the rank statistic allows. 60 calibration recordings make
+    the bound tight enough that a median-recording scale (delta = 0.5, about half) fails it; the
+    leave-one-out alpha of 59 x 300 windows differs too little here to need jackknife+'s 1 - 2 delta."""
+    rng = np.random.default_rng(seed)
+    eps, delta, n_rec = 0.05, 0.1, 60
+    cal, g_cal = _sessions(rng, n_rec, 300)
+    test, g_test = _sessions(rng, 400, 300)
+    alpha = cf.calibrate_per_cell_session_scaled(cal, g_cal, eps, delta)
+    frac = _recordings_cell_coverage_meeting(test, g_test, alpha, eps)
+    rank = cf.conformal_rank(n_rec, delta)
+    lo = stats.beta.ppf(1e-4, rank, n_rec + 1 - rank) - 4 * math.sqrt(0.25 / 400)
+    assert frac >= lo, (frac, lo)
+    # The pooled per-cell calibrator, same draw, meets the target in far fewer new recordings.
+    assert _recordings_cell_coverage_meeting(test, g_test, cf.calibrate_per_cell(cal, eps), eps) < frac
+
+
+def test_session_scale_matches_brute_force_oracle() -> None:
+    rng = np.random.default_rng(5)
+    cal, g = _sessions(rng, 12, 60)
+    cal[3, 1, 0] = np.nan  # an invalid cell is skipped, never counted as covered
+    eps, delta = 0.1, 0.2
+    c_r = []
+    for r in range(12):
+        alpha = np.array([[np.sort(v[~np.isnan(v)])[math.ceil(0.9 * (np.isfinite(v).sum() + 1)) - 1]
+                           for v in cal[g != r][:, k].T] for k in range(2)])
+        mine = cal[g == r]
+        ok = ~np.isnan(mine)
+        # Smallest candidate scale whose covered fraction of the valid cells reaches 1 - eps.
+        cands = np.sort((mine / alpha)[ok])
+        c_r.append(next(c for c in cands if (mine[ok] <= (c * np.broadcast_to(alpha, mine.shape))[ok]).mean() >= 0.9))
+    want = np.sort(c_r)[math.ceil(0.8 * 13) - 1]
+    assert cf.session_scale(cal, g, eps, delta) == pytest.approx(want, rel=1e-12)
+    np.testing.assert_allclose(cf.calibrate_per_cell_session_scaled(cal, g, eps, delta),
+                               cf.calibrate_per_cell(cal, eps) * want)
+    with pytest.raises(cf.CalibrationError):
+        cf.session_scale(cal[g < 5], g[g < 5], eps, delta=0.1)  # 5 recordings < 9 needed
