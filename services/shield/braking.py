@@ -120,6 +120,26 @@ def sample_knots(k: Knots, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return (s0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6, v0 + a0 * tau + j * tau**2 / 2, a0 + j * tau)
 
 
+def sample_knots_batch(ks: list[Knots], t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s, sdot, sddot) [C, M] of C profiles at their times t [C, M] (t >= 0) in one pass: the knots
+    side by side, each profile's times shifted past the previous profile's (one searchsorted
+    instead of C; the failsafe samples every candidate every cycle)."""
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 2 or t.shape[0] != len(ks):
+        raise ValueError(f"t must be [C = {len(ks)}, M], got {t.shape}")
+    gap = 1.0 + max(float(t.max(initial=0.0)), max(float(k[0][-1]) for k in ks))
+    off = gap * np.arange(len(ks))
+    starts = np.concatenate([k[0] for k in ks])
+    shifted = np.concatenate([k[0] + o for k, o in zip(ks, off)])
+    st = np.concatenate([k[1] for k in ks])
+    jk = np.concatenate([k[2] for k in ks])
+    idx = np.searchsorted(shifted, (t + off[:, None]).ravel(), side="right") - 1
+    s0, v0, a0, j = st[idx, 0], st[idx, 1], st[idx, 2], jk[idx]
+    tau = t.ravel() - starts[idx]
+    out = (s0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6, v0 + a0 * tau + j * tau**2 / 2, a0 + j * tau)
+    return tuple(x.reshape(t.shape) for x in out)  # type: ignore[return-value]
+
+
 def sample(state: PathState, phases: list[Phase], t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(s, sdot, sddot) at times t [N] (s after the profile's start); at rest after the last phase."""
     return sample_knots(knots(state, phases), t)

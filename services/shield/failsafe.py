@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.shield import panda
-from services.shield.braking import PathState, ScalingLimits, advance, brake_phases, step_phases
+from services.shield.braking import PathState, ScalingLimits, advance, brake_phases, sample_knots_batch, step_phases
 from services.shield.robot import Plan
 from services.shield.separation import HumanSet
 from services.shield.trajectory import NominalPath
@@ -80,7 +80,7 @@ class Failsafe:
         ends = [self.interval_ends(p.end) for p in plans]
         k = max(len(t) for t in ends) - 1
         t = np.stack([np.concatenate([e, np.full(k + 1 - len(e), e[-1])]) for e in ends])  # [C, K+1]
-        s = np.concatenate([p.sample(ti)[0] for p, ti in zip(plans, t)])
+        s = sample_knots_batch([p.knots for p in plans], t)[0].ravel()
         q = self.path.evaluate(s)[0]  # [C (K+1), dof]
         pts = panda.chain_points(q).reshape(len(plans), k + 1, -1, 3)
         dt = np.diff(t, axis=1)[:, :, None]

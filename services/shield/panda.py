@@ -7,6 +7,7 @@ a 0.8x and jerk 0.5x Franka's). Capsule radii follow SARA shield's Panda model (
 plus a secure radius of 0.02 m, added once in :func:`link_capsules`."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,39 +56,57 @@ class JointLimits:
     j: np.ndarray = field(default_factory=lambda: 0.5 * J_HW)
 
 
-def _dh(a: float, d: float, alpha: float, theta: np.ndarray) -> np.ndarray:
-    """[N, 4, 4] modified DH transforms RotX(alpha) TransX(a) RotZ(theta) TransZ(d)."""
-    ct, st = np.cos(theta), np.sin(theta)
-    ca, sa = np.cos(alpha), np.sin(alpha)
-    n = theta.shape[0]
-    t = np.zeros((n, 4, 4))
-    t[:, 0, 0], t[:, 0, 1], t[:, 0, 3] = ct, -st, a
-    t[:, 1, 0], t[:, 1, 1], t[:, 1, 2], t[:, 1, 3] = st * ca, ct * ca, -sa, -sa * d
-    t[:, 2, 0], t[:, 2, 1], t[:, 2, 2], t[:, 2, 3] = st * sa, ct * sa, ca, ca * d
-    t[:, 3, 3] = 1.0
-    return t
+def _chain(q: np.ndarray, rotations: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Origins [N, 10, 3] (and, if asked, rotations [N, 10, 3, 3]) of the chain frames.
+
+    Modified DH per joint, T = RotX(alpha) TransX(a) RotZ(theta) TransZ(d), written on the columns
+    x, y, z of the running rotation instead of 4x4 products (the cycle calls this on ~150
+    configurations every 10 ms): with m = R RotX(alpha), the origin moves by a m_x + d m_z and the
+    new axes are x' = cos(theta) m_x + sin(theta) m_y, y' = -sin(theta) m_x + cos(theta) m_y, z' = m_z."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    n = q.shape[0]
+    pos = np.empty((n, 10, 3))
+    rot = np.empty((n, 10, 3, 3)) if rotations else None
+    x, y, z = (np.broadcast_to(e, (n, 3)) for e in np.eye(3))
+    p = np.zeros((n, 3))
+    pos[:, 0] = p
+    if rot is not None:
+        rot[:, 0] = np.eye(3)
+    for i in range(8):
+        a, d, alpha = DH[i]
+        if alpha != 0.0:
+            ca, sa = math.cos(alpha), math.sin(alpha)
+            if abs(ca) < 1e-12:  # the Panda's +-90 deg twists: a pure swap (cos = 6e-17 dropped)
+                y, z = sa * z, -sa * y
+            else:
+                y, z = ca * y + sa * z, ca * z - sa * y
+        if a != 0.0:
+            p = p + a * x
+        if d != 0.0:
+            p = p + d * z
+        if i < DOF:
+            c, s = np.cos(q[:, i, None]), np.sin(q[:, i, None])
+            x, y = c * x + s * y, c * y - s * x
+        pos[:, i + 1] = p
+        if rot is not None:
+            rot[:, i + 1] = np.stack([x, y, z], axis=-1)
+    pos[:, 9] = p + TCP_OFFSET * z
+    if rot is not None:
+        rot[:, 9] = rot[:, 8]
+    return pos, rot
 
 
 def forward_kinematics(q: np.ndarray) -> np.ndarray:
     """Frames of the chain for configurations q [N, 7]: [N, 10, 4, 4] (base, joints 1..7, flange, TCP)."""
-    q = np.atleast_2d(np.asarray(q, dtype=float))
-    n = q.shape[0]
-    out = np.empty((n, 10, 4, 4))
-    out[:, 0] = np.eye(4)
-    cur = out[:, 0]
-    for i in range(8):
-        theta = q[:, i] if i < DOF else np.zeros(n)
-        cur = cur @ _dh(DH[i, 0], DH[i, 1], DH[i, 2], theta)
-        out[:, i + 1] = cur
-    tcp = np.eye(4)
-    tcp[2, 3] = TCP_OFFSET
-    out[:, 9] = cur @ tcp
+    pos, rot = _chain(q, rotations=True)
+    out = np.zeros(pos.shape[:2] + (4, 4))
+    out[..., :3, :3], out[..., :3, 3], out[..., 3, 3] = rot, pos, 1.0
     return out
 
 
 def chain_points(q: np.ndarray) -> np.ndarray:
     """Origins of the chain frames [N, 10, 3] (m, robot base = world frame)."""
-    return forward_kinematics(q)[:, :, :3, 3]
+    return _chain(q, rotations=False)[0]
 
 
 LINK_A = np.array([a for _, a, _, _ in LINKS])

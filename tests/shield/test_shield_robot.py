@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from services.shield import panda
-from services.shield.braking import PathState, advance, brake_phases, sample, step_phases
+from services.shield.braking import PathState, advance, brake_phases, sample, sample_knots_batch, step_phases
 from services.shield.cell import build_cell
 from services.shield.config import ShieldSettings
 from services.shield.robot import ControllerAdapter, Plan, SimulatedRobot
@@ -27,6 +27,37 @@ def test_forward_kinematics_known_poses():
     q = rng.uniform(panda.Q_MIN, panda.Q_MAX, (50, 7))
     d = np.linalg.norm(np.diff(panda.chain_points(q), axis=1), axis=-1)
     assert np.allclose(d, d[0], atol=1e-12)
+
+
+def _dh_matrix(a: float, d: float, alpha: float, theta: float) -> np.ndarray:
+    """Textbook modified DH transform RotX(alpha) TransX(a) RotZ(theta) TransZ(d) (oracle)."""
+    rx = np.eye(4)
+    rx[1:3, 1:3] = [[np.cos(alpha), -np.sin(alpha)], [np.sin(alpha), np.cos(alpha)]]
+    tx = np.eye(4)
+    tx[0, 3] = a
+    rz = np.eye(4)
+    rz[:2, :2] = [[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]]
+    tz = np.eye(4)
+    tz[2, 3] = d
+    return rx @ tx @ rz @ tz
+
+
+def test_forward_kinematics_equals_the_product_of_dh_matrices():
+    """The column recurrence of panda._chain against the plain 4x4 product, frame by frame."""
+    rng = np.random.default_rng(1)
+    q = rng.uniform(panda.Q_MIN, panda.Q_MAX, (20, 7))
+    frames = panda.forward_kinematics(q)
+    tcp = np.eye(4)
+    tcp[2, 3] = panda.TCP_OFFSET
+    for n in range(q.shape[0]):
+        cur = np.eye(4)
+        want = [cur]
+        for i in range(8):
+            cur = cur @ _dh_matrix(*panda.DH[i], q[n, i] if i < panda.DOF else 0.0)
+            want.append(cur)
+        want.append(cur @ tcp)
+        np.testing.assert_allclose(frames[n], np.stack(want), atol=1e-12)
+    np.testing.assert_allclose(panda.chain_points(q), frames[:, :, :3, 3], atol=0)
 
 
 def random_states(rng, n):
@@ -62,6 +93,21 @@ def test_plans_respect_joint_limits_and_end_at_rest(level):
         assert (q >= panda.Q_MIN - 1e-9).all() and (q <= panda.Q_MAX + 1e-9).all()
         end = plan.state(plan.end + 0.01)
         assert end.sd == 0.0 and end.sdd == 0.0
+
+
+def test_batch_sampling_equals_per_plan_sampling():
+    """The failsafe samples all candidates at once; each row must equal that plan's own samples,
+    at knots, between them, at the end and past it (padded rows hold the final state at rest)."""
+    rng = np.random.default_rng(7)
+    plans = [FS.candidate(st, lv) for st in random_states(rng, 3) for lv in (1.0, 0.5, 0.0)]
+    plans = [p for p in plans if p.end > 0.0]
+    t = np.stack([np.sort(np.concatenate([rng.choice(p.knots[0], 5), rng.uniform(0, p.end, 15), [p.end, p.end + 0.3]]))
+                  for p in plans])
+    got = sample_knots_batch([p.knots for p in plans], t)
+    for i, p in enumerate(plans):
+        want = p.sample(t[i])
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g[i], w)
 
 
 def test_braking_is_time_optimal_for_the_scaling_limits():
