@@ -6,7 +6,8 @@ Lanczos over the same S1/S6-S9 GGN windows): readout parameters (the shipped SLU
 velocity/pose embeddings (generic torch.func path, slower), the embeddings alone (``pose_embed``,
 ``vel+pose_embed``: parameters that see the input before any LayerNorm), and the per-sample normalised score
 (||J||^2 - ||J U||^2) / ||J||^2 (fraction of the Jacobian outside the data-constrained subspace), and
-a different reduced output (log predicted variances, covariance-head parameters). Rows are keyed
+a different reduced output (log predicted variances, covariance-head parameters), and ``backbone``
+(every backbone parameter, services.motion.reduced_model.full_backbone_reduction). Rows are keyed
 ``<variant>_k<k>`` (rows without the suffix: k = 100); results merge into the json.
 ``python -m bench.ood_variants [--variants readout --n 600 --k 100]``.
 """
@@ -23,7 +24,7 @@ import torch
 from bench.bench_ood import auroc, shuffled
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
 from services.motion.model import WorldPredictor
-from services.motion.reduced_model import MotionReducedModel, reduced_step
+from services.motion.reduced_model import MotionReducedModel, full_backbone_reduction, reduced_step
 from services.motion.slu import ModuleReduction, SluScorer, build_basis, jacobian
 from services.motion.slu_motion import CAL_SUBJECTS, GGN_SUBJECTS, batches_of, estimated_inputs, sample_windows
 
@@ -73,7 +74,7 @@ def main() -> None:
     variants = {"readout": MotionReducedModel(core), "readout+vel_embed": embed_reduction(core, ("vel_embed.weight", "vel_embed.bias")),
                 "readout+vel+pose_embed": embed_reduction(core, ("vel_embed.weight", "vel_embed.bias",
                                                                  "embed.0.weight", "embed.0.bias")),
-                "cov_head": cov_head_reduction(core),
+                "cov_head": cov_head_reduction(core), "backbone": full_backbone_reduction(core),
                 "pose_embed": embed_reduction(core, ("embed.0.weight", "embed.0.bias"), readout=False),
                 "vel+pose_embed": embed_reduction(core, ("vel_embed.weight", "vel_embed.bias", "embed.0.weight",
                                                          "embed.0.bias"), readout=False)}
