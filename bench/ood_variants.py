@@ -94,8 +94,8 @@ def main() -> None:
         t1 = time.perf_counter()
         a, b = scores(idx), scores(shf)
         t_score = (time.perf_counter() - t1) / (2 * args.n_eval)
-        name = f"{name}_k{args.k}"
-        res[name] = {"p": basis.p, "k": args.k, "auroc_shuffled_s11": auroc(a[0], b[0]),
+        name = f"{name}_k{args.k}" + ("" if args.n == 600 else f"_n{args.n}")
+        res[name] = {"p": basis.p, "k": args.k, "n_ggn": args.n, "auroc_shuffled_s11": auroc(a[0], b[0]),
                      "auroc_shuffled_s11_normalised": auroc(a[1], b[1]), "auroc_shuffled_s11_jac_norm": auroc(a[2], b[2]),
                      "build_s": round(t_build, 1), "score_ms_per_window_offline": round(1e3 * t_score, 2)}
         print(name, res[name], flush=True)
