@@ -23,27 +23,29 @@ def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
 def segment_segment_distance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
     """Minimum distance between segments a0-a1 and b0-b1 ([..., 3], broadcast).
 
-    Minimises |a0 + s u - b0 - t v| over the unit square: the interior stationary point when the lines
-    are not parallel, else (and always, as a safeguard) the four endpoint-to-segment distances; the
-    minimum of the candidates is exact because the minimum lies either inside or on the boundary."""
+    Closest points a0 + s u and b0 + t v with (s, t) in the unit square: s from the two lines'
+    stationary point, clamped; t = the projection of that point onto the second segment; where t
+    had to be clamped, s is re-projected from the clamped end. The minimum of the convex squared
+    distance over the square lies on the edge the clamping selects, so this is exact (the usual
+    clamped closest-point construction, e.g. Ericson, Real-Time Collision Detection, 5.1.9).
+    Parallel lines (tiny determinant) start from s = 0; point segments (zero length) are handled.
+    One norm per pair: the shield evaluates hundreds of pairs each 10 ms cycle."""
     a0, a1, b0, b1 = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (a0, a1, b0, b1)))
     u, v, w = a1 - a0, b1 - b0, a0 - b0
     uu, vv, uv = (u * u).sum(-1), (v * v).sum(-1), (u * v).sum(-1)
     uw, vw = (u * w).sum(-1), (v * w).sum(-1)
+    has_u, has_v = uu > 0.0, vv > 0.0
     det = uu * vv - uv * uv
-    ok = det > _EPS * np.maximum(uu * vv, _EPS)
+    crossing = has_u & has_v & (det > _EPS * np.maximum(uu * vv, _EPS))
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(ok, (uv * vw - vv * uw) / np.where(ok, det, 1.0), 0.0)
-        t = np.where(ok, (uu * vw - uv * uw) / np.where(ok, det, 1.0), 0.0)
-    inside = ok & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-    d_in = np.linalg.norm(w + s[..., None] * u - t[..., None] * v, axis=-1)
-    d_edges = np.minimum.reduce([
-        point_segment_distance(a0, b0, b1),
-        point_segment_distance(a1, b0, b1),
-        point_segment_distance(b0, a0, a1),
-        point_segment_distance(b1, a0, a1),
-    ])
-    return np.where(inside, np.minimum(d_in, d_edges), d_edges)
+        s = np.where(crossing, np.clip((uv * vw - vv * uw) / np.where(crossing, det, 1.0), 0.0, 1.0), 0.0)
+        # second segment a point: t = 0 and s the projection of b0 onto the first
+        s = np.where(has_u & ~has_v, np.clip(-uw / np.where(has_u, uu, 1.0), 0.0, 1.0), s)
+        t_free = np.where(has_v, (uv * s + vw) / np.where(has_v, vv, 1.0), 0.0)
+        t = np.clip(t_free, 0.0, 1.0)
+        s = np.where(has_u & (t != t_free), np.clip((uv * t - uw) / np.where(has_u, uu, 1.0), 0.0, 1.0), s)
+    d = w + s[..., None] * u - t[..., None] * v
+    return np.sqrt((d * d).sum(-1))
 
 
 def capsule_distance(a0, a1, ra, b0, b1, rb) -> np.ndarray:
