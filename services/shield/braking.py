@@ -114,9 +114,12 @@ def sample_knots(k: Knots, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     starts, st, jk = k
     t = np.asarray(t, dtype=float)
     idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(starts) - 1)
-    s0, v0, a0 = st[idx, 0], st[idx, 1], st[idx, 2]
-    j = jk[idx]
-    tau = t - starts[idx]
+    return _constant_jerk(st[idx], jk[idx], t - starts[idx])
+
+
+def _constant_jerk(st: np.ndarray, j: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s, sdot, sddot) a time tau after knot states st [N, 3] under constant jerks j [N]."""
+    s0, v0, a0 = st[:, 0], st[:, 1], st[:, 2]
     return (s0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6, v0 + a0 * tau + j * tau**2 / 2, a0 + j * tau)
 
 
@@ -134,9 +137,7 @@ def sample_knots_batch(ks: list[Knots], t: np.ndarray) -> tuple[np.ndarray, np.n
     st = np.concatenate([k[1] for k in ks])
     jk = np.concatenate([k[2] for k in ks])
     idx = np.searchsorted(shifted, (t + off[:, None]).ravel(), side="right") - 1
-    s0, v0, a0, j = st[idx, 0], st[idx, 1], st[idx, 2], jk[idx]
-    tau = t.ravel() - starts[idx]
-    out = (s0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6, v0 + a0 * tau + j * tau**2 / 2, a0 + j * tau)
+    out = _constant_jerk(st[idx], jk[idx], t.ravel() - starts[idx])
     return tuple(x.reshape(t.shape) for x in out)  # type: ignore[return-value]
 
 

@@ -385,6 +385,13 @@ def _sessions(rng: np.random.Generator, n_rec: int, per_rec: int) -> tuple[np.nd
     return s.reshape(-1, 2, 2), np.repeat(np.arange(n_rec), per_rec)
 
 
+def _new_recording_fraction_floor(n_rec: int, delta: float, n_test: int = 400) -> float:
+    """Lower bound on the fraction of n_test new recordings meeting the target: given the calibration
+    draw that fraction is Beta(rank, R + 1 - rank) (continuous scores), plus binomial noise."""
+    rank = cf.conformal_rank(n_rec, delta)
+    return stats.beta.ppf(1e-4, rank, n_rec + 1 - rank) - 4 * math.sqrt(0.25 / n_test)
+
+
 def _recordings_meeting(test: np.ndarray, group: np.ndarray, alpha: np.ndarray, eps: float) -> np.ndarray:
     """[K, J] fraction of test recordings whose own coverage at alpha is >= 1 - eps."""
     cov = np.stack([(test[group == r] <= alpha).mean(axis=0) for r in np.unique(group)])
@@ -400,10 +407,7 @@ def test_session_calibrator_covers_new_recordings_with_prob_1_minus_delta(seed: 
     test, g_test = _sessions(rng, 400, 300)
     alpha = cf.calibrate_per_cell_session(cal, g_cal, eps, delta)
     frac = _recordings_meeting(test, g_test, alpha, eps)
-    # Given the calibration draw, the fraction of new recordings with q_new <= alpha is
-    # Beta(rank, R + 1 - rank) (continuous scores), + binomial noise over 400 test recordings.
-    rank = cf.conformal_rank(n_rec, delta)
-    lo = stats.beta.ppf(1e-4, rank, n_rec + 1 - rank) - 4 * math.sqrt(0.25 / 400)
+    lo = _new_recording_fraction_floor(n_rec, delta)
     assert (frac >= lo).all(), (frac, lo)
 
 
@@ -449,8 +453,7 @@ def test_scaled_session_calibrator_covers_new_recordings_cells(seed: int) -> Non
     test, g_test = _sessions(rng, 400, 300)
     alpha = cf.calibrate_per_cell_session_scaled(cal, g_cal, eps, delta)
     frac = _recordings_cell_coverage_meeting(test, g_test, alpha, eps)
-    rank = cf.conformal_rank(n_rec, delta)
-    lo = stats.beta.ppf(1e-4, rank, n_rec + 1 - rank) - 4 * math.sqrt(0.25 / 400)
+    lo = _new_recording_fraction_floor(n_rec, delta)
     assert frac >= lo, (frac, lo)
     # The pooled per-cell calibrator, same draw, meets the target in far fewer new recordings.
     assert _recordings_cell_coverage_meeting(test, g_test, cf.calibrate_per_cell(cal, eps), eps) < frac
