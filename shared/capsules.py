@@ -24,11 +24,12 @@ def segment_segment_distance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1:
     """Minimum distance between segments a0-a1 and b0-b1 ([..., 3], broadcast).
 
     Closest points a0 + s u and b0 + t v with (s, t) in the unit square: s from the two lines'
-    stationary point, clamped; t = the projection of that point onto the second segment; where t
-    had to be clamped, s is re-projected from the clamped end. The minimum of the convex squared
-    distance over the square lies on the edge the clamping selects, so this is exact (the usual
-    clamped closest-point construction, e.g. Ericson, Real-Time Collision Detection, 5.1.9).
-    Parallel lines (tiny determinant) start from s = 0; point segments (zero length) are handled.
+    stationary point, clamped; t = the projection of that point onto the second segment, clamped;
+    then s re-projected from that t. The minimum of the convex squared distance over the square lies
+    on the edge the clamping selects, so this is exact (the clamped closest-point construction, e.g.
+    Ericson, Real-Time Collision Detection, 5.1.9). Where the determinant is too small to trust
+    (parallel or nearly parallel lines, very short or point segments) s starts from 0 and the four
+    endpoint-to-segment distances are taken as well, so those pairs are never above the endpoint form.
     One norm per pair: the shield evaluates hundreds of pairs each 10 ms cycle."""
     a0, a1, b0, b1 = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (a0, a1, b0, b1)))
     u, v, w = a1 - a0, b1 - b0, a0 - b0
@@ -39,13 +40,22 @@ def segment_segment_distance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1:
     crossing = has_u & has_v & (det > _EPS * np.maximum(uu * vv, _EPS))
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(crossing, np.clip((uv * vw - vv * uw) / np.where(crossing, det, 1.0), 0.0, 1.0), 0.0)
-        # second segment a point: t = 0 and s the projection of b0 onto the first
-        s = np.where(has_u & ~has_v, np.clip(-uw / np.where(has_u, uu, 1.0), 0.0, 1.0), s)
-        t_free = np.where(has_v, (uv * s + vw) / np.where(has_v, vv, 1.0), 0.0)
-        t = np.clip(t_free, 0.0, 1.0)
-        s = np.where(has_u & (t != t_free), np.clip((uv * t - uw) / np.where(has_u, uu, 1.0), 0.0, 1.0), s)
+        t = np.clip(np.where(has_v, (uv * s + vw) / np.where(has_v, vv, 1.0), 0.0), 0.0, 1.0)
+        # s re-projected from the chosen t: unchanged where (s, t) is already the minimum, the right
+        # edge where t was clamped, and what makes (nearly) parallel and point segments exact
+        s = np.where(has_u, np.clip((uv * t - uw) / np.where(has_u, uu, 1.0), 0.0, 1.0), s)
     d = w + s[..., None] * u - t[..., None] * v
-    return np.sqrt((d * d).sum(-1))
+    out = np.sqrt((d * d).sum(-1))
+    flat = ~crossing
+    if flat.any():  # (nearly) parallel or point segments, rare: also the four endpoint distances
+        i = np.nonzero(flat.ravel())[0]
+        p0, p1, q0, q1 = (x.reshape(-1, 3)[i] for x in (a0, a1, b0, b1))
+        ends = np.minimum.reduce([point_segment_distance(p0, q0, q1), point_segment_distance(p1, q0, q1),
+                                  point_segment_distance(q0, p0, p1), point_segment_distance(q1, p0, p1)])
+        out = out.reshape(-1)
+        out[i] = np.minimum(out[i], ends)
+        out = out.reshape(flat.shape)
+    return out
 
 
 def capsule_distance(a0, a1, ra, b0, b1, rb) -> np.ndarray:

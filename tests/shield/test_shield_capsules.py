@@ -6,7 +6,7 @@ pair is within half a grid step on each segment), which is the tolerance used.""
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from shared.capsules import capsule_distance, pairwise_capsule_clearance, segment_segment_distance
@@ -44,6 +44,7 @@ def test_random_segments(a0, a1, b0, b1):
 
 @settings(max_examples=80, deadline=None)
 @given(point, point, point, scale, scale)
+@example(np.zeros(3), np.array([0.0, 1.0, 1.0]), np.array([0.0, 0.0, 1.0]), 0.0, 3.17706824e-45)  # a 3e-45 m segment
 def test_parallel_segments(a0, a1, off, s0, s1):
     """b = a shifted by ``off`` with its own extent along the same direction (exactly parallel)."""
     u = a1 - a0
