@@ -28,8 +28,9 @@ def segment_segment_distance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1:
     then s re-projected from that t. The minimum of the convex squared distance over the square lies
     on the edge the clamping selects, so this is exact (the clamped closest-point construction, e.g.
     Ericson, Real-Time Collision Detection, 5.1.9). Where the determinant is too small to trust
-    (parallel or nearly parallel lines, very short or point segments) s starts from 0 and the four
-    endpoint-to-segment distances are taken as well, so those pairs are never above the endpoint form.
+    (parallel or nearly parallel lines, very short segments) s starts from 0 and the four
+    endpoint-to-segment distances are taken as well, so those pairs are never above the endpoint form;
+    a zero-length segment needs neither (the result is the other segment's projection of the point).
     One norm per pair: the shield evaluates hundreds of pairs each 10 ms cycle."""
     a0, a1, b0, b1 = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (a0, a1, b0, b1)))
     u, v, w = a1 - a0, b1 - b0, a0 - b0
@@ -46,8 +47,8 @@ def segment_segment_distance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1:
         s = np.where(has_u, np.clip((uv * t - uw) / np.where(has_u, uu, 1.0), 0.0, 1.0), s)
     d = w + s[..., None] * u - t[..., None] * v
     out = np.sqrt((d * d).sum(-1))
-    flat = ~crossing
-    if flat.any():  # (nearly) parallel or point segments, rare: also the four endpoint distances
+    flat = has_u & has_v & ~crossing  # a point segment is already exact: the other's projection of it
+    if flat.any():  # (nearly) parallel or very short segments, rare: also the four endpoint distances
         i = np.nonzero(flat.ravel())[0]
         p0, p1, q0, q1 = (x.reshape(-1, 3)[i] for x in (a0, a1, b0, b1))
         ends = np.minimum.reduce([point_segment_distance(p0, q0, q1), point_segment_distance(p1, q0, q1),
