@@ -56,6 +56,8 @@ bench-faults: $(STAMP)
 
 # Optional YOLO26-pose extra in its own venv (CUDA torch 2.14.1, ~5.5 GB; ~4 min from local wheels).
 $(YOLO_STAMP): requirements-yolo.txt
+	@free_kb=$$(df -Pk . | awk 'NR==2 {print $$4}'); if [ "$$free_kb" -lt 6500000 ]; then \
+	  echo "make: $(YOLO_VENV) needs ~6.5 GB of free disk (CUDA torch 2.14.1); only $$((free_kb / 1024)) MB free here" >&2; exit 1; fi
 	test -x $(YOLO_VENV)/bin/python || $(PYTHON) -m venv $(YOLO_VENV)
 	$(YOLO_VENV)/bin/pip install -q -r requirements-yolo.txt
 	$(YOLO_VENV)/bin/pip install -q --no-deps ultralytics==8.4.190
