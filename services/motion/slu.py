@@ -18,7 +18,6 @@ model later) can be scored.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math

@@ -1,7 +1,6 @@
 """Training: stage-2 freezing, overfitting a tiny batch, determinism, stage configs."""
 from __future__ import annotations
 
-import copy
 
 import pytest
 import torch

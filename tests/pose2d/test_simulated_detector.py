@@ -120,7 +120,7 @@ def test_missing_person_gives_ood_pose_without_joints():
     s = Pose2DSettings(ood_rate=0.3, event_types=["missing_person"])
     est = StereoPoseEstimator(calib, s, Counters())
     n = 0
-    for tr, tick, ds in _run(s, 200, calib):
+    for _tr, tick, ds in _run(s, 200, calib):
         if any(not v for v in ds.values()):
             pose = est.estimate(tick, ds, "h0", "simulated")
             assert pose.ood and pose.joints is None and pose.covs is None and pose.ood_reason == "missing_person"

@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from shared.body import PART_EXTRA, part_radii, part_segments
 from shared.liveliness import AliveWatcher, declare_alive
@@ -63,7 +64,7 @@ def test_env_then_flags(monkeypatch):
     monkeypatch.setenv("HRC_ZENOH_CONNECT", "tcp/zenoh:7447")
     s, z, _ = parse("demo", Demo, ["--name", "cli"])
     assert s.rate_hz == 10.0 and s.name == "cli" and z.connect == ["tcp/zenoh:7447"]
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="lease_ms"):
         ZenohConfig(lease_ms=5)
 
 

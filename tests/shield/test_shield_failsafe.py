@@ -166,7 +166,7 @@ def test_panda_mode_command_carries_the_verified_plan_to_standstill():
 
     mode = PandaMode(CFG)
     now = time.time()
-    for i in range(30):
+    for _ in range(30):
         tick = mode.tick([stream(person_occupancy(3.5, stamp=now - 0.05), t_rx_mono=10.0)], now, 10.0, True, CFG.cycle_s)
     cmd = decode(ShieldCommand, encode(make_command(CFG, 1, now, tick)))
     assert cmd.state == "CONTINUE" and cmd.speed_override == 1.0

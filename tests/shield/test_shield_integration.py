@@ -212,7 +212,7 @@ def test_kill9_of_producer_stops_within_200ms(shield, client_factory, router_end
     feeder = subprocess.Popen([sys.executable, "-m", "tests.shield.feeder", router_endpoint, str(FAR)],
                               cwd=ROOT, env=env)
     try:
-        t = rec.wait_state("CONTINUE", 0.0, 15.0)
+        rec.wait_state("CONTINUE", 0.0, 15.0)
         time.sleep(0.3)
         feeder.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()
