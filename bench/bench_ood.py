@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +29,7 @@ from scipy.stats import rankdata
 
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
 from services.motion.model import WorldPredictor
-from services.motion.ood_threshold import OodThreshold, conformal_quantile
-from services.motion.reduced_model import MotionReducedModel
+from services.motion.ood_threshold import conformal_quantile
 from services.motion.slu import SluBasis, SluScorer, build_basis, jacobian, peak_rss_mb, sha256_file
 from services.motion.slu_motion import (
     CAL_SUBJECTS,
@@ -49,6 +50,7 @@ RESULTS = Path(__file__).resolve().parent / "results" / "ood.json"
 CACHE = Path(__file__).resolve().parents[1] / "runs" / "slu"
 NOISE_M = 0.05
 SPEEDUP = 3
+FPS = 25.0  # deployment windows (services/motion/windows.py)
 
 Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
@@ -92,6 +94,35 @@ def latency_ms(fn: Callable[[np.ndarray, np.ndarray], float], poses: np.ndarray,
         fn(poses[i], covs[i])
         ts.append(1e3 * (time.perf_counter() - t0))
     return {"p50": float(np.percentile(ts, 50)), "p99": float(np.percentile(ts, 99))}
+
+
+def detector_latencies(model_path: Path, basis_path: Path, lp: np.ndarray, lc: np.ndarray, mu: np.ndarray,
+                       prec: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per-window latency of the online detectors (one thread), p50/p99 over the given windows."""
+    torch.set_num_threads(1)
+    online = build_slu_scorer(model_path, basis_path)
+    rm, sketched = online.model, online.scorer
+    wp = WorldPredictor(load_model(model_path)).eval()
+    step, sel, k_in = rm.step, list(rm.joints), lp.shape[1]
+
+    def cov_trace_online(p: np.ndarray, c: np.ndarray) -> float:
+        with torch.inference_mode():
+            _, sig = wp(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
+        return float(torch.diagonal(sig[0, step, sel], dim1=-2, dim2=-1).sum())
+
+    def maha_online(p: np.ndarray, c: np.ndarray) -> float:
+        with torch.inference_mode():
+            b = rm.prepare(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
+        d = rm.readout_features(b[0]).double().numpy()[0] - mu
+        return float(d @ prec @ d)
+
+    def sketch_online(p: np.ndarray, c: np.ndarray) -> float:
+        with torch.inference_mode():
+            b = rm.prepare(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
+        return float(sketched.score_jacobian(jacobian(rm, b), "sketch")[0])
+
+    return {"slu_mot": latency_ms(online, lp, lc), "slu_mot_sketch_path": latency_ms(sketch_online, lp[:50], lc[:50]),
+            "cov_trace": latency_ms(cov_trace_online, lp, lc), "mahalanobis": latency_ms(maha_online, lp, lc)}
 
 
 def main() -> None:
@@ -176,29 +207,17 @@ def main() -> None:
     score_s = time.perf_counter() - t0
 
     # ---------------------------------------------------------------- latency (one window, one thread)
+    # in a fresh process that holds only the detectors, as the motion service does: timed in this
+    # process (GBs of windows and Jacobians resident) the figures pick up page-fault noise
     lp = cal[0][:200].numpy().astype(np.float64)
     lc = cal[1][:200].numpy().astype(np.float64)
-
-    def cov_trace_online(p: np.ndarray, c: np.ndarray) -> float:
-        with torch.inference_mode():
-            _, sig = wp(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
-        return float(torch.diagonal(sig[0, step, sel], dim1=-2, dim2=-1).sum())
-
-    def maha_online(p: np.ndarray, c: np.ndarray) -> float:
-        with torch.inference_mode():
-            b = rm.prepare(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
-        d = rm.readout_features(b[0]).double().numpy()[0] - mu
-        return float(d @ prec @ d)
-
-    def sketch_online(p: np.ndarray, c: np.ndarray) -> float:
-        with torch.inference_mode():
-            b = rm.prepare(torch.from_numpy(p).float()[None], torch.from_numpy(c).float()[None], torch.ones(1, k_in))
-        return float(sketched.score_jacobian(jacobian(rm, b), "sketch")[0])
-
-    lat = {"slu_mot": latency_ms(online, lp, lc), "slu_mot_sketch_path": latency_ms(sketch_online, lp[:50], lc[:50]),
-           "cov_trace": latency_ms(cov_trace_online, lp, lc), "mahalanobis": latency_ms(maha_online, lp, lc)}
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        lat = pool.submit(detector_latencies, args.model, args.basis, lp, lc, mu, prec).result()
 
     # ---------------------------------------------------------------- metrics
+    speed = np.linalg.norm(np.diff(test_obs, axis=1), axis=-1).mean(axis=(1, 2)) * FPS  # m/s, GT window
+    speed_edges = np.quantile(speed, np.linspace(0.0, 1.0, 6))
+    speed_bin = np.clip(np.searchsorted(speed_edges, speed, side="right") - 1, 0, 4)
     res: dict[str, object] = {}
     for det in scores["cal"]:
         tau = conformal_quantile(scores["cal"][det], EPS_OOD)
@@ -210,6 +229,10 @@ def main() -> None:
             r[f"auroc_{key}"] = auroc(idv, o)
             r[f"fpr95_{key}"] = fpr_at_tpr(idv, o)
             r[f"tpr_at_tau_{key}"] = float((o > tau).mean())
+        # where the shuffled set is missed: AUROC of all ID windows vs the shuffled windows made from
+        # each quintile of the source window's mean joint speed (a nearly still window barely changes)
+        r["auroc_shuffled_by_speed_quintile"] = [auroc(idv, scores["shuffled"][det][speed_bin == q])
+                                                 for q in range(5)]
         if det in lat:
             r["latency_ms_p50"] = lat[det]["p50"]
             r["latency_ms_p99"] = lat[det]["p99"]
@@ -227,6 +250,7 @@ def main() -> None:
         "training subjects: exchangeable with windows of subjects f_mot was trained on (scores biased low: "
         "the model fits them); mix: S5 exchangeable with the pooled subject population. Chosen a priori: s11; "
         "the S5 figures are reported, never used to choose.")
+    res["shuffled_speed_quintile_edges_m_s"] = [round(float(x), 4) for x in speed_edges]
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
     res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
     res["slu_mot"]["negative_score_fraction_id"] = float((scores["id"]["slu_mot"] < 0).mean())  # type: ignore[index]
@@ -248,6 +272,7 @@ def main() -> None:
                      "heldout": f"S5 played back {SPEEDUP}x faster (held-out motion type)"},
         "model": str(args.model), "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                                              "torch 1 thread, shared with training",
+        "latency": "fresh spawned process holding only the detectors, torch 1 thread, 200 S11 windows (5 warm-up)",
         "score_seconds": round(score_s, 1), "bench_seconds": round(time.perf_counter() - t_start, 1),
         "peak_rss_mb": round(peak_rss_mb(), 1),
     }
@@ -271,6 +296,10 @@ def main() -> None:
     for name, r in res["slu_mot_calibration_sets"].items():  # type: ignore[union-attr]
         if isinstance(r, dict):
             print(f"SLU_mot tau from {name:45s}: tau {r['tau']:.4g}, false alarms on S5 {r['false_alarm_rate_s5']:.3f}")
+    print("AUROC shuffled by source-window speed quintile (edges "
+          + ", ".join(f"{x:.2f}" for x in speed_edges) + " m/s): "
+          + "; ".join(f"{d} " + " ".join(f"{a:.3f}" for a in res[d]["auroc_shuffled_by_speed_quintile"])  # type: ignore[index]
+                      for d in ("slu_mot", "cov_trace", "mahalanobis")))
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
     print(f"wrote {args.out}")
 
