@@ -499,6 +499,26 @@ def _print_table(rows: dict, model_name: str, n_test: int, n_rec: int, inputs: s
               "mid cov: truth 20 ms after each step (50 fps) inside the previous step's set grown at 2.0 m/s.\n")
 
 
+def must_show_summary(rows: dict[str, dict]) -> dict:
+    """The issue's two coverage figures at eps = 0.01, read off the rows of this run, with the
+    calibrator each comes from (the recording-level ones; the split-conformal rows beside them)."""
+    def pick(key: str, *fields: str) -> dict | None:
+        return None if key not in rows else {"row": key, **{f: rows[key].get(f) for f in fields}}
+
+    return {
+        "per_cell": pick("scaled_session_eps0.01", "per_cell_coverage", "per_cell_coverage_ci95_recordings", "volume_paper_m3"),
+        "per_window": pick("maxscore_session_eps0.01", "per_window_coverage", "per_window_coverage_ci95_recordings", "volume_paper_m3"),
+        "iso_1.6": pick("iso_1.6", "per_cell_coverage", "volume_paper_m3"),
+        "split_conformal_rows": {k: pick(k, "per_cell_coverage", "per_window_coverage", "volume_paper_m3")
+                                 for k in ("paper_eps0.01", "maxscore_eps0.01")},
+        "why": "S5 recordings are not exchangeable with S11 windows (subject shift), so the split-conformal "
+               "per-cell (paper_eps0.01) and max-score (maxscore_eps0.01) calibrators under-cover S5; the "
+               "per-cell and max-score calibrators that treat S11 recordings as the exchangeable unit "
+               "(services/motion/conformal.py: calibrate_per_cell_session_scaled, maxscore session) are "
+               "the ones these figures are read from (the motion service ships maxscore_session_eps0.01)",
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--predictor", choices=("learned", "cv"), default="learned",
@@ -551,6 +571,7 @@ def main(argv: list[str] | None = None) -> int:
              "paper_eps0.001", "scaled_session_eps0.001", "maxscore_eps0.001", "session_eps0.001", "maxscore_session_eps0.001", "iso_1.6", "iso_2.0"]
     rows = {k: rows[k] for k in order if k in rows} | {k: v for k, v in rows.items() if k not in order}
     result = {
+        "must_show": must_show_summary(rows),
         "protocol": {"calibration": CAL_SUBJECT, "test": TEST_SUBJECT, "coordinates": "world, z up, metres",
                      "joints": list(JOINT_NAMES), "k_in": K_I, "k_pred": K_P, "dt_s": DT, "stride": 1,
                      "phases": [0, 1], "inputs": INPUTS_DOC[args.inputs],
