@@ -145,42 +145,37 @@ class Failsafe:
         bh = 0.5 * np.linalg.norm(hb - ha, axis=-1) + hr  # [K, N]
         # midpoint distances of every pair [C, K, L, N] through one batched product; the rounding of
         # |x|^2 + |y|^2 - 2 x.y is covered by BOUND_EPS_M (lower bounds lowered, upper bounds raised)
-        d2 = (mr * mr).sum(-1)[..., None] + (mh * mh).sum(-1)[None, :, None] - 2.0 * np.matmul(mr, np.swapaxes(mh, -1, -2))[...]
+        d2 = (mr * mr).sum(-1)[..., None] + (mh * mh).sum(-1)[None, :, None] - 2.0 * np.matmul(mr, np.swapaxes(mh, -1, -2))
         dm = np.sqrt(np.maximum(d2, 0.0))
         lb = dm - br[..., None] - bh[None, :, None] - BOUND_EPS_M
-        thr = np.where(rep, m + REPORT_BAND_M, m)[:, None, None, None]  # the report band only where asked
+        ub = dm - rr[..., None] - hr[None, :, None] + BOUND_EPS_M
         sid = np.repeat(np.arange(S), np.diff(np.append(starts, lb.shape[-1])))  # slice of each column
-        close = lb <= thr
-        # pairs that pass on the lower bound alone (beyond thr): their bounds are the values
-        far = np.minimum.reduceat(np.where(close, np.inf, lb).min(axis=2), starts, axis=2)  # [C, K, S]
-        ci, ki, li, ni = np.nonzero(close)
-        si = sid[ni]
-        lb_i = lb[ci, ki, li, ni]
-        ub_i = dm[ci, ki, li, ni] - rr[ci, ki, li] - hr[ki, ni] + BOUND_EPS_M
-        fail_i = ub_i <= m
-        slice_fail = np.zeros((C, k, S), dtype=bool)
-        slice_fail[ci[fail_i], ki[fail_i], si[fail_i]] = True
+
+        def per_slice(x: np.ndarray, reduce: np.ufunc) -> np.ndarray:  # [C, K, L, N] -> [C, K, S]
+            return reduce.reduceat(reduce.reduce(x, axis=2), starts, axis=2)
+
+        fail = ub <= m  # this pair certainly fails (so does its slice in that interval)
+        slice_fail = per_slice(fail, np.logical_or)
         doomed = np.zeros(C, dtype=bool)
         if people is not None and mask is not None:
             pf = np.stack([slice_fail[..., a] if b is None else slice_fail[..., a] & slice_fail[..., b]
                            for a, b in people], axis=-1)
             doomed = (pf.any(axis=-1) & mask).any(axis=1)
-        need = lb_i <= m
+        need = lb <= m
         if rep.any():  # branch and bound: pairs that may attain the reported candidate's minimum
-            cut = np.full((C, S), m + REPORT_BAND_M)
-            np.minimum.at(cut, (ci, si), ub_i)
-            need |= rep[ci] & (lb_i <= cut[ci, si])
-        need &= ~fail_i & ~slice_fail[ci, ki, si] & (~doomed | rep)[ci]
-        val = np.where(fail_i, ub_i, lb_i)
-        if need.any():
-            e = np.nonzero(need)[0]
-            d = segment_segment_distance(ra[ci[e], ki[e], li[e]], rb[ci[e], ki[e], li[e]], ha[ki[e], ni[e]], hb[ki[e], ni[e]])
-            val[e] = d - rr[ci[e], ki[e], li[e]] - hr[ki[e], ni[e]]
-        out = far.copy()
-        np.minimum.at(out, (ci, ki, si), val)
+            close = lb <= np.where(rep, m + REPORT_BAND_M, m)[:, None, None, None]
+            cut = np.minimum(per_slice(np.where(close, ub, np.inf), np.minimum).min(axis=1), m + REPORT_BAND_M)
+            need |= rep[:, None, None, None] & close & (lb <= cut[:, sid][:, None, None, :])
+        need &= ~fail & ~slice_fail[:, :, None, sid] & (~doomed | rep)[:, None, None, None]
+        val = np.where(fail, ub, lb)  # bounds; exact distances where needed
+        e = np.nonzero(need)
+        if e[0].size:
+            ci, ki, li, ni = e
+            d = segment_segment_distance(ra[ci, ki, li], rb[ci, ki, li], ha[ki, ni], hb[ki, ni])
+            val[e] = d - rr[ci, ki, li] - hr[ki, ni]
         # in a failing slice only failing pairs count (their upper bounds)
-        worst_fail = np.full((C, k, S), np.inf)
-        np.minimum.at(worst_fail, (ci[fail_i], ki[fail_i], si[fail_i]), ub_i[fail_i])
+        out = per_slice(val, np.minimum)
+        worst_fail = per_slice(np.where(fail, ub, np.inf), np.minimum)
         return np.where(slice_fail, worst_fail, out), doomed
 
     def clearances(self, robot: Tube, human: Tube, report: bool = False) -> np.ndarray:
