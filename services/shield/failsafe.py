@@ -128,8 +128,9 @@ class Failsafe:
         the margin; the upper bound |m_r - m_h| - r_r - r_h fails it when at or below; only pairs in
         between get the exact segment distance, and none in an (interval, slice) that already fails.
         ``report`` (per candidate, or for all): also every pair whose lower bound is below both the
-        slice's smallest upper bound and margin + ``REPORT_BAND_M`` (branch and bound), so a passing
-        candidate reports its exact minimum when that is within the band, a lower bound beyond it.
+        slice's smallest upper bound over its real intervals (``mask``, when given) and margin +
+        ``REPORT_BAND_M`` (branch and bound), so a passing candidate reports its exact minimum over its
+        real intervals when that is within the band, a lower bound beyond it.
         ``people`` (per person: main slice, alt slice or None) with the real-interval ``mask`` [C, K]:
         candidates certain to fail from the upper bounds alone (some real interval where every model
         of some person fails) get no exact distances unless reported: their verdict cannot change.
@@ -164,7 +165,8 @@ class Failsafe:
         need = lb <= m
         if rep.any():  # branch and bound: pairs that may attain the reported candidate's minimum
             close = lb <= np.where(rep, m + REPORT_BAND_M, m)[:, None, None, None]
-            cut = np.minimum(per_slice(np.where(close, ub, np.inf), np.minimum).min(axis=1), m + REPORT_BAND_M)
+            real = close if mask is None else close & mask[:, :, None, None]  # padded intervals do not count
+            cut = np.minimum(per_slice(np.where(real, ub, np.inf), np.minimum).min(axis=1), m + REPORT_BAND_M)
             need |= rep[:, None, None, None] & close & (lb <= cut[:, sid][:, None, None, :])
         need &= ~fail & ~slice_fail[:, :, None, sid] & (~doomed | rep)[:, None, None, None]
         val = np.where(fail, ub, lb)  # bounds; exact distances where needed

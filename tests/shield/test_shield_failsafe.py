@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from services.shield.braking import PathState
@@ -51,6 +51,50 @@ def test_certified_clearance_agrees_with_exact_distances(x):
             assert got[c][mask[c]].min() <= e.min() + 1e-9
         if (e > m).all() and e.min() <= m + REPORT_BAND_M:
             assert got[c][mask[c]].min() == pytest.approx(exact[c][mask[c]].min(), abs=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@example(x1=1.0, y1=0.0, x2=1.5, y2=0.0, alt=False, report=[False, False, False, False, True], margin=0.0)
+@given(x1=st.floats(0.3, 2.5), y1=st.floats(-1.0, 1.0), x2=st.floats(0.3, 2.5), y2=st.floats(-1.0, 1.0),
+       alt=st.booleans(), report=st.lists(st.booleans(), min_size=5, max_size=5),
+       margin=st.sampled_from([0.0, 0.05, 0.2]))
+def test_slice_clearances_of_several_people_agree_with_exact_distances(x1, y1, x2, y2, alt, report, margin):
+    """Oracle for the multi-slice broad phase (two persons, one optionally with a second model, report
+    flags per candidate): per real interval and slice, the verdict equals the exact one, a pass is a
+    lower bound, a fail an upper bound, and a reported candidate's slice minimum is exact within the band."""
+    from services.shield.failsafe import REPORT_BAND_M, Failsafe
+
+    fs = Failsafe(FS.path, FS.lim, FS.cycle_s, FS.interval_s, FS.levels, FS.alpha, margin)
+    state = PathState(1.0, 0.8, 0.3)
+    plans = [p for p in (fs.candidate(state, lv) for lv in fs.levels) if p.end > 0.0][:5]
+    robot, mask = fs.robot_tubes(plans)
+    a = human(x1, y=y1)
+    b = human(x2, y=y2, human="h1")
+    if alt:
+        b = TrackedHuman(b.set, b.age, b.v, alt=HumanSet.from_occupancy(person_occupancy(x2 - 0.1, y2, stamp=time.time(),
+                                                                                          r_meas=0.01)))
+    tube, starts, people = fs._human_slices([a, b], mask.shape[1])
+    rep = np.array(report[:len(plans)])
+    got, doomed = fs.slice_clearances(robot, tube, starts, rep, people, mask)
+    ra, rb, rr = robot
+    ha, hb, hr = (t[:mask.shape[1]] for t in tube)
+    d = segment_segment_distance(ra[:, :, :, None], rb[:, :, :, None], ha[None, :, None], hb[None, :, None])
+    d = d - rr[..., None] - hr[None, :, None]  # [C, K, L, N]
+    exact = np.minimum.reduceat(d.min(axis=2), starts, axis=2)  # [C, K, S]
+    for c in range(len(plans)):
+        if doomed[c] and not rep[c]:
+            continue  # verdict already certain: values need not be exact (the cycle never uses them)
+        g, e = got[c][mask[c]], exact[c][mask[c]]
+        assert ((g > margin) == (e > margin)).all()
+        assert (g[g > margin] <= e[g > margin] + 1e-9).all()  # passes: lower bounds
+        assert (g[g <= margin] >= e[g <= margin] - 1e-9).all()  # fails: upper bounds
+        if rep[c]:
+            for si in range(len(starts)):
+                if (e[:, si] > margin).all() and e[:, si].min() <= margin + REPORT_BAND_M:
+                    assert g[:, si].min() == pytest.approx(e[:, si].min(), abs=1e-9)
+    per = np.stack([exact[..., i] if j is None else np.maximum(exact[..., i], exact[..., j]) for i, j in people], -1)
+    certain_fail = (np.where(mask[..., None], per, np.inf) <= margin).any(axis=(1, 2))
+    assert (doomed <= certain_fail).all()  # doomed only when some person certainly fails
 
 
 @pytest.mark.parametrize("x", [0.5, 0.8, 1.1, 1.4, 2.0])
