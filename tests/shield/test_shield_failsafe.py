@@ -12,7 +12,7 @@ from services.shield.braking import PathState
 from services.shield.cell import build_cell
 from services.shield.config import ShieldSettings
 from services.shield.decision import decide_verified
-from services.shield.failsafe import TrackedHuman
+from services.shield.failsafe import REPORT_BAND_M, Failsafe, TrackedHuman
 from services.shield.robot import SimulatedRobot
 from services.shield.separation import HumanSet
 from shared.capsules import segment_segment_distance
@@ -28,22 +28,27 @@ def human(x, age=0.1, v=2.0, **kw):
     return TrackedHuman(HumanSet.from_occupancy(person_occupancy(x, stamp=time.time(), **kw)), age, v)
 
 
+def pair_clearances(robot, tube):
+    """Brute-force oracle: exact capsule clearance of every robot link and human part [C, K, L, N]."""
+    (ra, rb, rr), k = robot, robot[2].shape[1]
+    ha, hb, hr = (t[:k] for t in tube)
+    d = segment_segment_distance(ra[:, :, :, None], rb[:, :, :, None], ha[None, :, None], hb[None, :, None])
+    return d - rr[..., None] - hr[None, :, None]
+
+
 @pytest.mark.parametrize("x", [0.6, 0.9, 1.2, 1.6, 2.5])
 def test_certified_clearance_agrees_with_exact_distances(x):
     """Oracle: exact segment distances of every robot-human pair of every interval."""
     plans = [FS.candidate(MOVING, lv) for lv in (1.0, 0.5, 0.0)]
     (ra, rb, rr), mask = FS.robot_tubes(plans)
     tube = FS.human_tube([human(x)], mask.shape[1])
-    ha, hb, hr = tube
-    exact = segment_segment_distance(ra[:, :, :, None], rb[:, :, :, None], ha[None, :, None], hb[None, :, None])
-    exact = (exact - rr[..., None] - hr[None, :, None]).min(axis=(2, 3))
+    exact = pair_clearances((ra, rb, rr), tube).min(axis=(2, 3))
     m = FS.margin_m
     for report in (False, True):
         got = FS.clearances((ra, rb, rr), tube, report)
         assert ((got > m) == (exact > m))[mask].all()
         assert (got[mask][got[mask] > m] <= exact[mask][got[mask] > m] + 1e-9).all()  # passes are lower bounds
     # report: a passing candidate gives its exact minimum when within the report band
-    from services.shield.failsafe import REPORT_BAND_M
     got = FS.clearances((ra, rb, rr), tube, True)
     for c in range(len(plans)):
         e = exact[c][mask[c]]
@@ -62,8 +67,6 @@ def test_slice_clearances_of_several_people_agree_with_exact_distances(x1, y1, x
     """Oracle for the multi-slice broad phase (two persons, one optionally with a second model, report
     flags per candidate): per real interval and slice, the verdict equals the exact one, a pass is a
     lower bound, a fail an upper bound, and a reported candidate's slice minimum is exact within the band."""
-    from services.shield.failsafe import REPORT_BAND_M, Failsafe
-
     fs = Failsafe(FS.path, FS.lim, FS.cycle_s, FS.interval_s, FS.levels, FS.alpha, margin)
     state = PathState(1.0, 0.8, 0.3)
     plans = [p for p in (fs.candidate(state, lv) for lv in fs.levels) if p.end > 0.0][:5]
@@ -76,11 +79,7 @@ def test_slice_clearances_of_several_people_agree_with_exact_distances(x1, y1, x
     tube, starts, people = fs._human_slices([a, b], mask.shape[1])
     rep = np.array(report[:len(plans)])
     got, doomed = fs.slice_clearances(robot, tube, starts, rep, people, mask)
-    ra, rb, rr = robot
-    ha, hb, hr = (t[:mask.shape[1]] for t in tube)
-    d = segment_segment_distance(ra[:, :, :, None], rb[:, :, :, None], ha[None, :, None], hb[None, :, None])
-    d = d - rr[..., None] - hr[None, :, None]  # [C, K, L, N]
-    exact = np.minimum.reduceat(d.min(axis=2), starts, axis=2)  # [C, K, S]
+    exact = np.minimum.reduceat(pair_clearances(robot, tube).min(axis=2), starts, axis=2)  # [C, K, S]
     for c in range(len(plans)):
         if doomed[c] and not rep[c]:
             continue  # verdict already certain: values need not be exact (the cycle never uses them)
@@ -109,12 +108,10 @@ def test_cycle_choice_agrees_with_exact_distances(x, alt_r):
         h = TrackedHuman(h.set, h.age, h.v, alt=alt)
     state = PathState(1.0, 0.7, 0.5)
     plans = [FS.candidate(state, lv) for lv in FS.levels]
-    (ra, rb, rr), mask = FS.robot_tubes(plans)
+    robot, mask = FS.robot_tubes(plans)
 
     def exact(hs):
-        ha, hb, hr = FS.human_tube([TrackedHuman(hs, h.age, h.v)], mask.shape[1])
-        d = segment_segment_distance(ra[:, :, :, None], rb[:, :, :, None], ha[None, :, None], hb[None, :, None])
-        return (d - rr[..., None] - hr[None, :, None]).min(axis=(2, 3))
+        return pair_clearances(robot, FS.human_tube([TrackedHuman(hs, h.age, h.v)], mask.shape[1])).min(axis=(2, 3))
 
     c = exact(h.set) if h.alt is None else np.maximum(exact(h.set), exact(h.alt))
     ok = np.where(mask, c > FS.margin_m, True).all(axis=1)
