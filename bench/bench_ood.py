@@ -8,7 +8,8 @@ position noise the covariances do not report), (iii) a held-out motion type: S5 
 speed (H3.6M has no running; the model trained on all 15 actions, so no real action is held out).
 Detectors: SLU (paper formula, folded online path), SLU sketch-space residual, the unsketched dense
 low-rank score at the same k (isolates the sketch), ||J||^2 alone, predicted-covariance magnitude
-(trace of the predicted Sigma at the reduced step/joints), readout-feature Mahalanobis.
+(trace of the predicted Sigma at the reduced step/joints), readout-feature Mahalanobis, and, as a
+reference built for the shuffle only, the inputs' von Neumann ratio (how visible the shuffle is at all).
 ``python -m bench.bench_ood [--n-test 1000]``; S5 is subsampled (seeded) to keep it a few minutes.
 """
 from __future__ import annotations
@@ -69,6 +70,47 @@ def fpr_at_tpr(id_scores: np.ndarray, ood_scores: np.ndarray, tpr: float = 0.95)
 
 def shuffled(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.stack([w[rng.permutation(w.shape[0])] for w in obs])
+
+
+def von_neumann_ratio(poses: np.ndarray) -> np.ndarray:
+    """Sum of squared frame-to-frame steps over the squared spread about the window mean, [B, K, J, 3] -> [B].
+
+    The classical test of serial independence (von Neumann 1941): ~0 for a smooth trajectory, ~2 for
+    an exchangeable (time-shuffled) sequence. A reference row built for the time-shuffle OOD set, not a
+    general detector: it shows how much of the shuffle is visible in the inputs at all, against what
+    the model-based detectors see through f_mot."""
+    steps = np.diff(poses, axis=1)
+    spread = poses - poses.mean(axis=1, keepdims=True)
+    return np.square(steps).sum(axis=(1, 2, 3)) / np.maximum(np.square(spread).sum(axis=(1, 2, 3)), 1e-30)
+
+
+def plot_shuffle_by_speed(scores: dict[str, dict[str, np.ndarray]], taus: dict[str, float], speed_bin: np.ndarray,
+                          edges: np.ndarray, path: Path, detectors: tuple[str, ...] = ("slu_mot", "von_neumann_ratio")) -> None:
+    """Histograms of ID (all S5 windows) vs shuffled windows per source-speed quintile, with tau:
+    where SLU_mot misses and whether the inputs show the shuffle at all."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(detectors), 5, figsize=(16, 3.2 * len(detectors)), squeeze=False)
+    for row, det in zip(axes, detectors, strict=True):
+        idv, shf = scores["id"][det], scores["shuffled"][det]
+        lo, hi = np.percentile(np.concatenate([idv, shf]), [0.5, 99.5])
+        bins = np.geomspace(max(lo, 1e-6), hi, 40) if lo > 0 else np.linspace(lo, hi, 40)
+        for q, ax in enumerate(row):
+            o = shf[speed_bin == q]
+            ax.hist(idv, bins, alpha=0.5, density=True, label="ID (all)")
+            ax.hist(o, bins, alpha=0.5, density=True, label="shuffled")
+            ax.axvline(taus[det], color="k", lw=1, ls="--", label="tau")
+            if lo > 0:
+                ax.set_xscale("log")
+            ax.set_title(f"{det}: {edges[q]:.2f}-{edges[q + 1]:.2f} m/s, AUROC {auroc(idv, o):.3f}", fontsize=9)
+            ax.tick_params(labelsize=7)
+        row[0].legend(fontsize=7)
+    fig.suptitle("bench-ood, S5: in-distribution vs time-shuffled windows by source-window mean joint speed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
 
 
 def ensure_artefacts(model_path: Path, basis_path: Path, rebuild: bool) -> None:
@@ -195,6 +237,7 @@ def main() -> None:
             d = rm.readout_features(batch[0]).double().numpy() - mu
             out["mahalanobis"].append(np.einsum("bi,ij,bj->b", d, prec, d))
         res_ = {k: np.concatenate(v) for k, v in out.items()}
+        res_["von_neumann_ratio"] = von_neumann_ratio(x[0].double().numpy())
         # extra row: per-sample normalised paper score (fraction of ||J||^2 outside the data subspace)
         res_["slu_mot_normalised"] = res_["slu_mot"] / np.maximum(res_["jac_norm"], 1e-30)
         return res_
@@ -230,7 +273,7 @@ def main() -> None:
             r[f"fpr95_{key}"] = fpr_at_tpr(idv, o)
             r[f"tpr_at_tau_{key}"] = float((o > tau).mean())
         # where the shuffled set is missed: AUROC of all ID windows vs the shuffled windows made from
-        # each quintile of the source window's mean joint speed (a nearly still window barely changes)
+        # each quintile of the source window's mean joint speed (f_mot's detectors miss the slow ones)
         r["auroc_shuffled_by_speed_quintile"] = [auroc(idv, scores["shuffled"][det][speed_bin == q])
                                                  for q in range(5)]
         if det in lat:
@@ -271,13 +314,16 @@ def main() -> None:
         "ood_sets": {"shuffled": "input frames randomly permuted", "noisy": f"+{NOISE_M} m iid position noise",
                      "heldout": f"S5 played back {SPEEDUP}x faster (held-out motion type)"},
         "model": str(args.model), "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                                             "torch 1 thread, shared with training",
+                                             "torch 1 thread",
         "latency": "fresh spawned process holding only the detectors, torch 1 thread, 200 S11 windows (5 warm-up)",
         "score_seconds": round(score_s, 1), "bench_seconds": round(time.perf_counter() - t_start, 1),
         "peak_rss_mb": round(peak_rss_mb(), 1),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2) + "\n")
+    plot_path = args.out.with_name(args.out.stem + "_scores.png")
+    plot_shuffle_by_speed(scores, {d: res[d]["tau"] for d in ("slu_mot", "von_neumann_ratio")},  # type: ignore[index]
+                          speed_bin, speed_edges, plot_path)
 
     print(f"bench-ood ({args.model.name}; S5 subsample {args.n_test} windows/set, S11 n_cal "
           f"{res['setup']['n_cal']}, eps_OOD {EPS_OOD})")  # type: ignore[index]
@@ -299,9 +345,9 @@ def main() -> None:
     print("AUROC shuffled by source-window speed quintile (edges "
           + ", ".join(f"{x:.2f}" for x in speed_edges) + " m/s): "
           + "; ".join(f"{d} " + " ".join(f"{a:.3f}" for a in res[d]["auroc_shuffled_by_speed_quintile"])  # type: ignore[index]
-                      for d in ("slu_mot", "cov_trace", "mahalanobis")))
+                      for d in ("slu_mot", "cov_trace", "mahalanobis", "von_neumann_ratio")))
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out} and {plot_path}")
 
 
 if __name__ == "__main__":

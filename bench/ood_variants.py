@@ -8,7 +8,8 @@ velocity/pose embeddings (generic torch.func path, slower), the embeddings alone
 (||J||^2 - ||J U||^2) / ||J||^2 (fraction of the Jacobian outside the data-constrained subspace), and
 a different reduced output (log predicted variances, covariance-head parameters), and ``backbone``
 (every backbone parameter, services.motion.reduced_model.full_backbone_reduction). Rows are keyed
-``<variant>_k<k>`` (rows without the suffix: k = 100); results merge into the json.
+``<variant>_k<k>[_n<n>][_<tag>]`` (rows without the k suffix: k = 100; a tag names a model other than
+the shipped one, ``--model``); results merge into the json.
 ``python -m bench.ood_variants [--variants readout --n 600 --k 100]``.
 """
 from __future__ import annotations
@@ -62,9 +63,12 @@ def main() -> None:
     ap.add_argument("--n-eval", type=int, default=400, help="S11 ID and shuffled windows each")
     ap.add_argument("--k", type=int, default=100)
     ap.add_argument("--variants", default="readout,readout+vel_embed,readout+vel+pose_embed,cov_head")
+    ap.add_argument("--model", type=Path, default=DEFAULT_MODEL_PATH, help="motion model (a candidate, before shipping)")
+    ap.add_argument("--out", type=Path, default=OUT, help="json the rows merge into")
+    ap.add_argument("--tag", default=None, help="row-name suffix for another model (default: its file stem)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    core = load_model(DEFAULT_MODEL_PATH)
+    core = load_model(args.model)
     k_in = core.cfg.k_in
     ggn = estimated_inputs(sample_windows(GGN_SUBJECTS, args.n, 0, k_in), 0)
     obs = sample_windows(CAL_SUBJECTS, args.n_eval, 99, k_in)
@@ -95,14 +99,18 @@ def main() -> None:
         a, b = scores(idx), scores(shf)
         t_score = (time.perf_counter() - t1) / (2 * args.n_eval)
         name = f"{name}_k{args.k}" + ("" if args.n == 600 else f"_n{args.n}")
+        if args.tag or args.model.resolve() != Path(DEFAULT_MODEL_PATH).resolve():
+            name += f"_{args.tag or args.model.stem}"
         res[name] = {"p": basis.p, "k": args.k, "n_ggn": args.n, "auroc_shuffled_s11": auroc(a[0], b[0]),
                      "auroc_shuffled_s11_normalised": auroc(a[1], b[1]), "auroc_shuffled_s11_jac_norm": auroc(a[2], b[2]),
-                     "build_s": round(t_build, 1), "score_ms_per_window_offline": round(1e3 * t_score, 2)}
+                     "build_s": round(t_build, 1), "score_ms_per_window_offline": round(1e3 * t_score, 2),
+                     "model": args.model.name if args.tag is None else f"{args.tag} ({args.model})"}
         print(name, res[name], flush=True)
-    res["setup"] = {"ggn": f"{GGN_SUBJECTS} n={args.n}", "eval": f"{CAL_SUBJECTS} n={args.n_eval} ID + shuffled",
-                    "k": args.k, "sketch": "identity (dense)", "note": "tuning set: S11 only, never S5"}
-    old = json.loads(OUT.read_text()) if OUT.is_file() else {}
-    OUT.write_text(json.dumps({**old, **res}, indent=2) + "\n")
+    res["setup"] = {"ggn": f"{GGN_SUBJECTS}, n_ggn windows (per row; 600 where a row has no n_ggn)",
+                    "eval": f"{CAL_SUBJECTS} n={args.n_eval} ID + shuffled", "k": "per row",
+                    "sketch": "identity (dense)", "note": "tuning set: S11 only, never S5"}
+    old = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    args.out.write_text(json.dumps({**old, **res}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

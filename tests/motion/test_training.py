@@ -1,15 +1,15 @@
-"""Training: stage-2 freezing, overfitting a tiny batch, determinism, stage configs."""
+"""Training: stage-2 freezing, overfitting a tiny batch, determinism, stage configs, model options."""
 from __future__ import annotations
-
 
 import pytest
 import torch
+from pydantic import ValidationError
 
 from services.motion.model import DCTFormer
 from services.motion.model_config import MotionModelConfig
 from services.motion.training import losses
-from services.motion.training.config import StageConfig, profile
-from services.motion.training.loop import _trainable, init_head_from_errors, stage_loss
+from services.motion.training.config import StageConfig, profile, with_model_options
+from services.motion.training.loop import _trainable, init_head_from_errors, run_stage, stage_loss
 
 
 def _windows(b: int = 32, seed: int = 0) -> torch.Tensor:
@@ -104,3 +104,19 @@ def test_noise_shrinkage_trains_only_on_estimated_inputs() -> None:
     assert not model.velocity_shrink.requires_grad
     assert any(p is model.velocity_shrink for p in _trainable(model, mixed))
     assert model.velocity_shrink.requires_grad
+
+
+def test_model_options_replace_validated_fields_and_refuse_unknown_ones() -> None:
+    base = profile("deployment")
+    changed = with_model_options(base, {"embed_norm": "false", "dct_k": "20"})
+    assert changed.model.embed_norm is False and changed.model.dct_k == 20
+    assert base.model.embed_norm is True and changed.stages == base.stages
+    with pytest.raises(ValueError, match="unknown model option"):
+        with_model_options(base, {"embed_nrom": "false"})
+    with pytest.raises(ValidationError, match="dct_k"):
+        with_model_options(base, {"dct_k": "60"})
+
+
+def test_model_options_are_refused_for_a_stage_that_loads_its_model() -> None:
+    with pytest.raises(ValueError, match="takes its model config"):
+        run_stage("deployment", 3, model_options={"embed_norm": "false"})

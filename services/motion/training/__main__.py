@@ -14,12 +14,17 @@ def main() -> None:
     parser.add_argument("--run-dir", type=Path, default=None)
     parser.add_argument("--fresh", action="store_true", help="ignore last.pt, start over")
     parser.add_argument("--steps", type=int, default=None, help="override (smoke tests)")
+    parser.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="replace a model-config field for an A/B run, e.g. embed_norm=false (repeatable)")
     args = parser.parse_args()
+    options = dict(o.split("=", 1) for o in args.model_option if "=" in o)
+    if len(options) != len(args.model_option):
+        parser.error("--model-option takes KEY=VALUE")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from services.motion.training.loop import DEFAULT_RUN_DIR, run_stage
 
     run_stage(args.profile, args.stage, args.run_dir or DEFAULT_RUN_DIR, args.data_dir,
-              args.fresh, args.steps)
+              args.fresh, args.steps, options)
 
 
 if __name__ == "__main__":

@@ -164,3 +164,14 @@ def profile(name: str) -> ProfileConfig:
             threads=int(os.environ.get("HRC_TORCH_THREADS", "2")),
         )
     raise ValueError(f"unknown profile {name!r}; use 'deployment' or 'literature'")
+
+
+def with_model_options(prof: ProfileConfig, options: dict[str, str]) -> ProfileConfig:
+    """The profile with some model-config fields replaced (``--model-option embed_norm=false``), validated
+    like the config itself; for documented A/B experiments, not for shipping a profile nobody can name."""
+    unknown = sorted(set(options) - set(MotionModelConfig.model_fields))
+    if unknown:
+        raise ValueError(f"unknown model option(s) {unknown}; known: {sorted(MotionModelConfig.model_fields)}")
+    model = MotionModelConfig.model_validate({**prof.model.model_dump(), **options})
+    return prof.model_copy(update={"model": model})
+

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from services.motion.model import DCTFormer, canonical_frame, covariance_features
 from services.motion.training import losses
-from services.motion.training.config import ProfileConfig, StageConfig, profile
+from services.motion.training.config import ProfileConfig, StageConfig, profile, with_model_options
 from services.motion.training.estimated_inputs import simulate_estimated_inputs
 from services.motion.windows import WindowBank, load_sequences
 from shared.joints import MIRROR_PAIRS
@@ -193,12 +193,19 @@ def run_stage(
     data_dir: str | None = None,
     fresh: bool = False,
     steps_override: int | None = None,
+    model_options: dict[str, str] | None = None,
 ) -> Path:
-    """Train one stage; returns the path of its best checkpoint."""
+    """Train one stage; returns the path of its best checkpoint. ``model_options`` replace model-config
+    fields of a stage that builds a fresh model (a later stage takes its config from the checkpoint)."""
     prof = profile(prof_name)
     if stage_no not in prof.stages:
         raise ValueError(f"profile {prof_name} has stages {sorted(prof.stages)}, not {stage_no}")
     st = prof.stages[stage_no]
+    if model_options:
+        if st.init_from_stage is not None:
+            raise ValueError(f"stage {stage_no} starts from stage {st.init_from_stage}'s checkpoint and takes its "
+                             "model config from there; pass model options to the stage that builds the model")
+        prof = with_model_options(prof, model_options)
     if steps_override:
         st = st.model_copy(update={"steps": steps_override})
     torch.set_num_threads(prof.threads)
