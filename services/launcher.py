@@ -4,7 +4,9 @@ Each child is a real process talking over the real router on loopback, exactly a
 launcher supervises them (a crashed child is restarted after ``restart_delay_s``, as compose's
 ``restart: unless-stopped`` does), prints a status line from the wire, and stops everything on
 Ctrl-C / SIGTERM / ``--duration``, leaving no orphans (children also get SIGTERM if the launcher dies,
-via PR_SET_PDEATHSIG)."""
+via PR_SET_PDEATHSIG). The renderer is an observer: it runs at a lower CPU priority (``--render-nice``)
+so that drawing the video never takes cycles from the safety loop on a small machine (on 2 cores it
+made the shield miss its 10 ms period in ~11 % of cycles at normal priority, ~1 % without it)."""
 from __future__ import annotations
 
 import argparse
@@ -37,6 +39,14 @@ def _die_with_parent() -> None:
         pass
 
 
+def _child_setup(nice: int):  # type: ignore[no-untyped-def]
+    def setup() -> None:
+        _die_with_parent()
+        if nice:
+            os.nice(nice)
+    return setup
+
+
 @dataclass
 class Child:
     name: str
@@ -45,6 +55,7 @@ class Child:
     restarts: int = 0
     died_at: float | None = None
     log_path: Path | None = None
+    nice: int = 0  # added to the launcher's niceness (lower priority); only ever raised
 
     def start(self, env: dict[str, str], log_dir: Path | None) -> None:
         out = None
@@ -52,7 +63,7 @@ class Child:
             self.log_path = log_dir / f"{self.name}.log"
             out = open(self.log_path, "ab")
         self.proc = subprocess.Popen(self.argv, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
-                                     preexec_fn=_die_with_parent)
+                                     preexec_fn=_child_setup(self.nice))
         self.died_at = None
 
 
@@ -86,7 +97,7 @@ class Monitor:
 
 
 def build_children(endpoint: str, with_router: bool, render: str | None, duration: float | None,
-                   extra: dict[str, list[str]]) -> list[Child]:
+                   extra: dict[str, list[str]], render_nice: int = 10) -> list[Child]:
     py = sys.executable
     host_port = endpoint
     children = []
@@ -96,7 +107,8 @@ def build_children(endpoint: str, with_router: bool, render: str | None, duratio
         children.append(Child(name, [py, "-m", f"services.{name}", "--zenoh-connect", endpoint, *extra.get(name, [])]))
     if render:
         d = ["--duration", str(max(duration - 3.0, 1.0))] if duration else []
-        children.append(Child("render", [py, "-m", "tools.render_run", "--zenoh-connect", endpoint, "--out", render, *d]))
+        children.append(Child("render", [py, "-m", "tools.render_run", "--zenoh-connect", endpoint, "--out", render, *d],
+                              nice=max(render_nice, 0)))
     return children
 
 
@@ -107,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="router endpoint the services connect to")
     p.add_argument("--no-router", action="store_true", help="use an already running router at --endpoint")
     p.add_argument("--render", default="out/run.mp4", help="render the run to this video ('' to disable)")
+    p.add_argument("--render-nice", type=int, default=10,
+                   help="niceness added to the renderer (an observer; 0 = same priority as the services)")
     p.add_argument("--log-dir", default="out/logs", help="child logs go here ('' = this terminal)")
     p.add_argument("--no-restart", action="store_true", help="do not restart crashed services")
     p.add_argument("--restart-delay-s", type=float, default=1.0)
@@ -123,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         (ROOT / ns.render).parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONUNBUFFERED="1")
     extra = {n: getattr(ns, f"{n}_args").split() for n in PIPELINE}
-    children = build_children(ns.endpoint, not ns.no_router, ns.render or None, ns.duration, extra)
+    children = build_children(ns.endpoint, not ns.no_router, ns.render or None, ns.duration, extra, ns.render_nice)
 
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
