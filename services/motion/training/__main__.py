@@ -17,9 +17,9 @@ def main() -> None:
     parser.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE",
                         help="replace a model-config field for an A/B run, e.g. embed_norm=false (repeatable)")
     args = parser.parse_args()
-    options = dict(o.split("=", 1) for o in args.model_option if "=" in o)
-    if len(options) != len(args.model_option):
+    if any("=" not in o for o in args.model_option):
         parser.error("--model-option takes KEY=VALUE")
+    options = dict(o.split("=", 1) for o in args.model_option)  # a repeated key: the last one wins
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from services.motion.training.loop import DEFAULT_RUN_DIR, run_stage
 

@@ -174,4 +174,3 @@ def with_model_options(prof: ProfileConfig, options: dict[str, str]) -> ProfileC
         raise ValueError(f"unknown model option(s) {unknown}; known: {sorted(MotionModelConfig.model_fields)}")
     model = MotionModelConfig.model_validate({**prof.model.model_dump(), **options})
     return prof.model_copy(update={"model": model})
-
