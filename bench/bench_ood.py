@@ -10,6 +10,9 @@ Detectors: SLU (paper formula, folded online path), SLU sketch-space residual, t
 low-rank score at the same k (isolates the sketch), ||J||^2 alone, predicted-covariance magnitude
 (trace of the predicted Sigma at the reduced step/joints), readout-feature Mahalanobis, and, as a
 reference built for the shuffle only, the inputs' von Neumann ratio (how visible the shuffle is at all).
+What a miss costs: on separate S5 windows with their real continuation (each OOD set built the same way),
+the window miss rate of the motion service's conformal sets (any joint/step outside its sphere), over
+all windows and over those each detector passes (``set_window_miss_rate_*``).
 ``python -m bench.bench_ood [--n-test 1000]``; S5 is subsampled (seeded) to keep it a few minutes.
 """
 from __future__ import annotations
@@ -28,6 +31,8 @@ import numpy as np
 import torch
 from scipy.stats import rankdata
 
+from services.motion.config import DEFAULT_CALIBRATION
+from services.motion.conformal import CalibrationError, conformal_radii, covered, load_calibration
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
 from services.motion.model import WorldPredictor
 from services.motion.ood_threshold import conformal_quantile
@@ -113,6 +118,33 @@ def plot_shuffle_by_speed(scores: dict[str, dict[str, np.ndarray]], taus: dict[s
     plt.close(fig)
 
 
+def future_sets(long: np.ndarray, k_in: int, speedup: int, rng: np.random.Generator, noise_m: float,
+                gen: torch.Generator) -> dict[str, tuple[Inputs, np.ndarray]]:
+    """Windows with their real continuation, for the set-coverage check: long GT windows
+    [B, (k_in + K_P) * speedup, J, 3] -> per set (inputs as f_mot gets them, GT future [B, K_P, J, 3]).
+    A shuffled window keeps the future of its source window: where the person really was next."""
+    normal = long[:, -(long.shape[1] // speedup):]
+    fast = np.ascontiguousarray(long[:, ::speedup])
+    obs, fut = np.ascontiguousarray(normal[:, :k_in]), normal[:, k_in:]
+    noisy = estimated_inputs(obs, 43)
+    noisy = (noisy[0] + noise_m * torch.randn(noisy[0].shape, generator=gen), noisy[1], noisy[2])
+    return {"id": (estimated_inputs(obs, 41), fut), "shuffled": (estimated_inputs(shuffled(obs, rng), 42), fut),
+            "noisy": (noisy, fut),
+            "heldout_fast3x": (estimated_inputs(np.ascontiguousarray(fast[:, :k_in]), 44), fast[:, k_in:])}
+
+
+def window_misses(wp: WorldPredictor, art, x: Inputs, future: np.ndarray) -> np.ndarray:
+    """Per window: does the occupancy (the service's conformal spheres) miss the real future anywhere
+    (any joint, any step)? [B] bool. The deployed calibration bounds this at eps for ID windows."""
+    out = []
+    with torch.no_grad():
+        for lo in range(0, int(x[0].shape[0]), 256):
+            mu, sig = wp(*(t[lo:lo + 256] for t in x))
+            radii = conformal_radii(sig.numpy(), art)
+            out.append(~covered(future[lo:lo + 256], mu.double().numpy(), radii).all(axis=(1, 2)))
+    return np.concatenate(out)
+
+
 def ensure_artefacts(model_path: Path, basis_path: Path, rebuild: bool) -> None:
     """Build + calibrate the shipped SLU_mot artefacts if absent or made for another model."""
     ok = basis_path.is_file() and not rebuild
@@ -174,6 +206,8 @@ def main() -> None:
     ap.add_argument("--n-test", type=int, default=1000, help="S5 windows per set (seeded subsample)")
     ap.add_argument("--n-cal", type=int, default=2000, help="S11 calibration windows")
     ap.add_argument("--rebuild", action="store_true")
+    ap.add_argument("--calibration", type=Path, default=Path(DEFAULT_CALIBRATION),
+                    help="conformal set artefact for the set-coverage check (the motion service's default)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -249,6 +283,22 @@ def main() -> None:
     scores = {name: all_scores(x) for name, x in [("cal", cal), ("cal_train", train_cal)] + list(sets.items())}
     score_s = time.perf_counter() - t0
 
+    # ---------------------------------------------------------------- what a miss costs
+    # Do the occupancy sets still hold on the windows a detector lets through? Separate windows with
+    # their continuation (the AUROC sets above stay as they were), the service's conformal calibration.
+    coverage: dict[str, object] = {}
+    try:
+        art = load_calibration(args.calibration, args.model)
+    except CalibrationError as exc:
+        print(f"set-coverage check skipped: {exc}")
+        art = None
+    if art is not None:
+        fut_long = sample_windows(TEST_SUBJECTS, args.n_test, 13, (k_in + core.cfg.k_pred) * SPEEDUP)
+        fsets = future_sets(fut_long, k_in, SPEEDUP, np.random.default_rng(45), NOISE_M, torch.Generator().manual_seed(46))
+        coverage = {"scores": {name: all_scores(x) for name, (x, _) in fsets.items()},
+                    "miss": {name: window_misses(wp, art, x, fut) for name, (x, fut) in fsets.items()},
+                    "calibration": f"{args.calibration.name} ({art.id}, eps {art.epsilon})"}
+
     # ---------------------------------------------------------------- latency (one window, one thread)
     # in a fresh process that holds only the detectors, as the motion service does: timed in this
     # process (GBs of windows and Jacobians resident) the figures pick up page-fault noise
@@ -276,6 +326,10 @@ def main() -> None:
         # each quintile of the source window's mean joint speed (f_mot's detectors miss the slow ones)
         r["auroc_shuffled_by_speed_quintile"] = [auroc(idv, scores["shuffled"][det][speed_bin == q])
                                                  for q in range(5)]
+        if coverage:  # window miss rate of the occupancy sets on the windows this detector passes (score <= tau)
+            for name, miss in coverage["miss"].items():  # type: ignore[union-attr]
+                passed = coverage["scores"][name][det] <= tau  # type: ignore[index]
+                r[f"set_window_miss_rate_passed_{name.split('_')[0]}"] = float(miss[passed].mean()) if passed.any() else None
         if det in lat:
             r["latency_ms_p50"] = lat[det]["p50"]
             r["latency_ms_p99"] = lat[det]["p99"]
@@ -293,6 +347,9 @@ def main() -> None:
         "training subjects: exchangeable with windows of subjects f_mot was trained on (scores biased low: "
         "the model fits them); mix: S5 exchangeable with the pooled subject population. Chosen a priori: s11; "
         "the S5 figures are reported, never used to choose.")
+    if coverage:
+        res["set_window_miss_rate_all"] = {name: float(m.mean()) for name, m in coverage["miss"].items()}  # type: ignore[union-attr]
+        res["set_window_miss_rate_all"]["calibration"] = coverage["calibration"]  # type: ignore[index]
     res["shuffled_speed_quintile_edges_m_s"] = [round(float(x), 4) for x in speed_edges]
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
     res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
@@ -346,6 +403,14 @@ def main() -> None:
           + ", ".join(f"{x:.2f}" for x in speed_edges) + " m/s): "
           + "; ".join(f"{d} " + " ".join(f"{a:.3f}" for a in res[d]["auroc_shuffled_by_speed_quintile"])  # type: ignore[index]
                       for d in ("slu_mot", "cov_trace", "mahalanobis", "von_neumann_ratio")))
+    if coverage:
+        sets_ = list(res["set_window_miss_rate_all"])[:-1]  # type: ignore[arg-type]
+        print("occupancy window miss rate (any joint/step outside its set; " + str(coverage["calibration"]) + "): "
+              + "all windows " + ", ".join(f"{n} {res['set_window_miss_rate_all'][n]:.3f}" for n in sets_))  # type: ignore[index]
+        for det in ("slu_mot", "cov_trace", "mahalanobis"):
+            print(f"  on the windows {det} passes: " + ", ".join(
+                f"{n} {v:.3f}" if (v := res[det].get(f"set_window_miss_rate_passed_{n.split('_')[0]}")) is not None  # type: ignore[union-attr]
+                else f"{n} -" for n in sets_))
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
     print(f"wrote {args.out} and {plot_path}")
 

@@ -1,7 +1,9 @@
 """The bench-ood metrics and reference statistic (no data needed)."""
 import numpy as np
+import torch
 
-from bench.bench_ood import auroc, plot_shuffle_by_speed, shuffled, von_neumann_ratio
+from bench.bench_ood import auroc, future_sets, plot_shuffle_by_speed, shuffled, von_neumann_ratio, window_misses
+from services.motion.conformal import make_artefact
 
 
 def test_auroc_is_the_mann_whitney_probability_with_ties_half() -> None:
@@ -35,3 +37,35 @@ def test_shuffle_plot_is_written(tmp_path) -> None:
     plot_shuffle_by_speed(scores, {"slu_mot": 1.0, "von_neumann_ratio": 1.0}, np.arange(50) % 5,
                           np.linspace(0, 1, 6), out)
     assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_future_sets_keep_the_real_continuation_of_each_window() -> None:
+    rng = np.random.default_rng(3)
+    long = np.cumsum(rng.normal(0.0, 0.01, size=(4, 60 * 3, 13, 3)), axis=1) + np.array([0.0, 0.0, 1.0])
+    sets = future_sets(long, 50, 3, np.random.default_rng(4), 0.05, torch.Generator().manual_seed(5))
+    assert set(sets) == {"id", "shuffled", "noisy", "heldout_fast3x"}
+    for name in ("id", "shuffled", "noisy"):  # normal speed: the last 60 frames, future = their last 10
+        np.testing.assert_array_equal(sets[name][1], long[:, -10:])
+        assert tuple(sets[name][0][0].shape) == (4, 50, 13, 3)
+    np.testing.assert_array_equal(sets["heldout_fast3x"][1], long[:, ::3][:, 50:])
+    # the shuffled inputs are not in time order: far rougher than the ID inputs of the same windows
+    assert von_neumann_ratio(sets["shuffled"][0][0].numpy()).min() > von_neumann_ratio(sets["id"][0][0].numpy()).max()
+
+
+class _LastFramePredictor:
+    """Stand-in predictor: mu = last input frame at every step, Sigma = (5 cm)^2 I."""
+
+    def __call__(self, poses: torch.Tensor, covs: torch.Tensor, valid: torch.Tensor):
+        mu = poses[:, -1:].expand(-1, 10, -1, -1)
+        return mu, (0.05**2 * torch.eye(3, dtype=torch.float64)).expand(*mu.shape[:-1], 3, 3)
+
+
+def test_window_misses_flags_a_window_when_any_joint_step_leaves_its_sphere() -> None:
+    art = make_artefact(np.full((10, 13), 2.0), epsilon=0.01, calibrator="max_score", n_windows=1, n_sequences=1,
+                        dt_s=0.04, data={}, protocol="test", model_id="m", model_sha256="0" * 64)
+    poses = torch.zeros(3, 50, 13, 3)
+    x = (poses, torch.zeros(3, 50, 13, 3, 3), torch.ones(3, 50))
+    future = np.zeros((3, 10, 13, 3))
+    future[1, 9, 4] = [0.0, 0.0, 0.11]  # radius 2 x 5 cm = 10 cm: 11 cm away is outside
+    future[2, 0, 0] = [0.0, 0.09, 0.0]  # 9 cm: inside
+    np.testing.assert_array_equal(window_misses(_LastFramePredictor(), art, x, future), [False, True, False])
