@@ -32,7 +32,13 @@ import torch
 from scipy.stats import rankdata
 
 from services.motion.config import DEFAULT_CALIBRATION
-from services.motion.conformal import CalibrationError, conformal_radii, covered, load_calibration
+from services.motion.conformal import (
+    CalibrationArtefact,
+    CalibrationError,
+    conformal_radii,
+    covered,
+    load_calibration,
+)
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
 from services.motion.model import WorldPredictor
 from services.motion.ood_threshold import conformal_quantile
@@ -133,7 +139,8 @@ def future_sets(long: np.ndarray, k_in: int, speedup: int, rng: np.random.Genera
             "heldout_fast3x": (estimated_inputs(np.ascontiguousarray(fast[:, :k_in]), 44), fast[:, k_in:])}
 
 
-def window_misses(wp: WorldPredictor, art, x: Inputs, future: np.ndarray) -> np.ndarray:
+def window_misses(wp: Callable[..., tuple[torch.Tensor, torch.Tensor]], art: CalibrationArtefact, x: Inputs,
+                  future: np.ndarray) -> np.ndarray:
     """Per window: does the occupancy (the service's conformal spheres) miss the real future anywhere
     (any joint, any step)? [B] bool. The deployed calibration bounds this at eps for ID windows."""
     out = []
