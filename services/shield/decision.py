@@ -10,6 +10,7 @@ state is the worst over persons; no data at all, or a lost producer, is STOP."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from services.shield.braking import PathState
 from services.shield.config import ShieldSettings
@@ -66,7 +67,7 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
         return None
     occ = rec.msg
     age = now - occ.stamp
-    base = dict(human=s.human, data_age_s=age, data_stamp=occ.stamp)
+    base: dict[str, Any] = dict(human=s.human, data_age_s=age, data_stamp=occ.stamp)
     if s.last_reject_mono is not None and s.last_reject_mono >= rec.t_rx_mono:
         return Verdict("STOP", "rejected", f"newest occupancy on {s.key} was invalid", **base)
     if age < -cfg.max_future_s:
@@ -91,7 +92,7 @@ def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsu
     t = check_trust(s, now, now_mono, cfg)
     if not isinstance(t, Trusted):
         return t
-    base = dict(human=t.human, data_age_s=now - t.data_stamp, data_stamp=t.data_stamp)
+    base: dict[str, Any] = dict(human=t.human, data_age_s=now - t.data_stamp, data_stamp=t.data_stamp)
     sep = min_separation(t.set, robot, t.age, t.age + cfg.reaction_time_s + cfg.stopping_time_s, t.v)
     if sep is None:
         return Verdict("STOP", "invalid", "no valid occupancy step covers the current time", **base)
@@ -111,7 +112,7 @@ def decide(streams: list[StreamState], now: float, now_mono: float, producer_ali
     verdicts = [v for v in (assess_stream(s, now, now_mono, robot, cfg) for s in streams) if v is not None]
     clearances = [v.clearance_m for v in verdicts if v.clearance_m is not None]
     ages = [v.data_age_s for v in verdicts if v.data_age_s is not None]
-    summary = dict(clearance_m=min(clearances) if clearances else None, data_age_s=max(ages) if ages else None,
+    summary: dict[str, Any] = dict(clearance_m=min(clearances) if clearances else None, data_age_s=max(ages) if ages else None,
                    data_stamp=min((v.data_stamp for v in verdicts if v.data_stamp), default=0.0))
     if not verdicts:
         return Verdict("STOP", "no_data", "no occupancy received", **summary), verdicts
@@ -155,7 +156,7 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
         if cfg.degraded_policy == "worst_case" and t.reason in WORST_CASE_REASONS and s.rec is not None:
             h = HumanSet.from_occupancy(s.rec.msg).worst_case()
             trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
-    summary = dict(data_age_s=max(ages) if ages else None,
+    summary: dict[str, Any] = dict(data_age_s=max(ages) if ages else None,
                    data_stamp=min((t.data_stamp for t in trusted), default=0.0))
     if not trusted and not failures:
         return Verdict("STOP", "no_data", "no occupancy received", **summary), None
@@ -168,7 +169,7 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
                            t.set.worst_case() if cfg.either_model and t.mode == "conformal" else None)
               for t in trusted]
     res = failsafe.cycle(state, humans, max_level=1.0 if cap == "CONTINUE" else cfg.slow_override)
-    v = dict(clearance_m=res.clearance_m, **summary)
+    v: dict[str, Any] = dict(clearance_m=res.clearance_m, **summary)
     if res.plan is None:
         if res.checked == 0:
             return Verdict("STOP", "invalid", "no valid occupancy step covers the plan; braking on the last verified plan", **v), res
