@@ -124,6 +124,17 @@ def plot_shuffle_by_speed(scores: dict[str, dict[str, np.ndarray]], taus: dict[s
     plt.close(fig)
 
 
+def ood_sets(obs: np.ndarray, fast_obs: np.ndarray, rng: np.random.Generator, noise_m: float, gen: torch.Generator,
+             seeds: tuple[int, int, int, int]) -> dict[str, Inputs]:
+    """The ID set and the three OOD sets, as f_mot gets them (through the simulated triangulation), from GT
+    windows ``obs`` [B, k_in, J, 3] and ``fast_obs`` (the same source played back faster); ``seeds`` of the
+    triangulation noise for (id, shuffled, noisy, fast), ``rng`` shuffles, ``gen`` draws the extra noise."""
+    noisy = estimated_inputs(obs, seeds[2])
+    return {"id": estimated_inputs(obs, seeds[0]), "shuffled": estimated_inputs(shuffled(obs, rng), seeds[1]),
+            "heldout_fast3x": estimated_inputs(fast_obs, seeds[3]),
+            "noisy": (noisy[0] + noise_m * torch.randn(noisy[0].shape, generator=gen), noisy[1], noisy[2])}
+
+
 def future_sets(long: np.ndarray, k_in: int, speedup: int, rng: np.random.Generator, noise_m: float,
                 gen: torch.Generator) -> dict[str, tuple[Inputs, np.ndarray]]:
     """Windows with their real continuation, for the set-coverage check: long GT windows
@@ -131,12 +142,10 @@ def future_sets(long: np.ndarray, k_in: int, speedup: int, rng: np.random.Genera
     A shuffled window keeps the future of its source window: where the person really was next."""
     normal = long[:, -(long.shape[1] // speedup):]
     fast = np.ascontiguousarray(long[:, ::speedup])
-    obs, fut = np.ascontiguousarray(normal[:, :k_in]), normal[:, k_in:]
-    noisy = estimated_inputs(obs, 43)
-    noisy = (noisy[0] + noise_m * torch.randn(noisy[0].shape, generator=gen), noisy[1], noisy[2])
-    return {"id": (estimated_inputs(obs, 41), fut), "shuffled": (estimated_inputs(shuffled(obs, rng), 42), fut),
-            "noisy": (noisy, fut),
-            "heldout_fast3x": (estimated_inputs(np.ascontiguousarray(fast[:, :k_in]), 44), fast[:, k_in:])}
+    fut = normal[:, k_in:]
+    sets = ood_sets(np.ascontiguousarray(normal[:, :k_in]), np.ascontiguousarray(fast[:, :k_in]), rng, noise_m, gen,
+                    (41, 42, 43, 44))
+    return {name: (x, fast[:, k_in:] if name == "heldout_fast3x" else fut) for name, x in sets.items()}
 
 
 def window_misses(wp: Callable[..., tuple[torch.Tensor, torch.Tensor]], art: CalibrationArtefact, x: Inputs,
@@ -232,15 +241,8 @@ def main() -> None:
     cal = estimated_inputs(cal_obs, 0 + 7)
     long = sample_windows(TEST_SUBJECTS, args.n_test, 11, k_in * SPEEDUP)
     test_obs = long[:, -k_in:]
-    rng = np.random.default_rng(5)
-    sets: dict[str, Inputs] = {
-        "id": estimated_inputs(test_obs, 21),
-        "shuffled": estimated_inputs(shuffled(test_obs, rng), 22),
-        "heldout_fast3x": estimated_inputs(np.ascontiguousarray(long[:, ::SPEEDUP]), 24),
-    }
-    noisy = estimated_inputs(test_obs, 23)
-    gen = torch.Generator().manual_seed(25)
-    sets["noisy"] = (noisy[0] + NOISE_M * torch.randn(noisy[0].shape, generator=gen), noisy[1], noisy[2])
+    sets = ood_sets(test_obs, np.ascontiguousarray(long[:, ::SPEEDUP]), np.random.default_rng(5), NOISE_M,
+                    torch.Generator().manual_seed(25), (21, 22, 23, 24))
 
     # ---------------------------------------------------------------- detectors
     dense_path = CACHE / f"slu_mot_dense_{sha256_file(args.model)[:12]}_k{basis.hyper['k']}.pt"
@@ -293,7 +295,9 @@ def main() -> None:
     # ---------------------------------------------------------------- what a miss costs
     # Do the occupancy sets still hold on the windows a detector lets through? Separate windows with
     # their continuation (the AUROC sets above stay as they were), the service's conformal calibration.
-    coverage: dict[str, object] = {}
+    cov_scores: dict[str, dict[str, np.ndarray]] = {}  # per set, per detector (empty: check skipped)
+    cov_miss: dict[str, np.ndarray] = {}  # per set: the sets miss the window's real future
+    cov_label = ""
     try:
         art = load_calibration(args.calibration, args.model)
     except CalibrationError as exc:
@@ -302,9 +306,9 @@ def main() -> None:
     if art is not None:
         fut_long = sample_windows(TEST_SUBJECTS, args.n_test, 13, (k_in + core.cfg.k_pred) * SPEEDUP)
         fsets = future_sets(fut_long, k_in, SPEEDUP, np.random.default_rng(45), NOISE_M, torch.Generator().manual_seed(46))
-        coverage = {"scores": {name: all_scores(x) for name, (x, _) in fsets.items()},
-                    "miss": {name: window_misses(wp, art, x, fut) for name, (x, fut) in fsets.items()},
-                    "calibration": f"{args.calibration.name} ({art.id}, eps {art.epsilon})"}
+        cov_scores = {name: all_scores(x) for name, (x, _) in fsets.items()}
+        cov_miss = {name: window_misses(wp, art, x, fut) for name, (x, fut) in fsets.items()}
+        cov_label = f"{args.calibration.name} ({art.id}, eps {art.epsilon})"
 
     # ---------------------------------------------------------------- latency (one window, one thread)
     # in a fresh process that holds only the detectors, as the motion service does: timed in this
@@ -333,10 +337,9 @@ def main() -> None:
         # each quintile of the source window's mean joint speed (f_mot's detectors miss the slow ones)
         r["auroc_shuffled_by_speed_quintile"] = [auroc(idv, scores["shuffled"][det][speed_bin == q])
                                                  for q in range(5)]
-        if coverage:  # window miss rate of the occupancy sets on the windows this detector passes (score <= tau)
-            for name, miss in coverage["miss"].items():  # type: ignore[union-attr]
-                passed = coverage["scores"][name][det] <= tau  # type: ignore[index]
-                r[f"set_window_miss_rate_passed_{name.split('_')[0]}"] = float(miss[passed].mean()) if passed.any() else None
+        for name, miss in cov_miss.items():  # window miss rate of the sets on the windows this detector passes
+            passed = cov_scores[name][det] <= tau
+            r[f"set_window_miss_rate_passed_{name.split('_')[0]}"] = float(miss[passed].mean()) if passed.any() else None
         if det in lat:
             r["latency_ms_p50"] = lat[det]["p50"]
             r["latency_ms_p99"] = lat[det]["p99"]
@@ -354,9 +357,9 @@ def main() -> None:
         "training subjects: exchangeable with windows of subjects f_mot was trained on (scores biased low: "
         "the model fits them); mix: S5 exchangeable with the pooled subject population. Chosen a priori: s11; "
         "the S5 figures are reported, never used to choose.")
-    if coverage:
-        res["set_window_miss_rate_all"] = {name: float(m.mean()) for name, m in coverage["miss"].items()}  # type: ignore[union-attr]
-        res["set_window_miss_rate_all"]["calibration"] = coverage["calibration"]  # type: ignore[index]
+    if cov_miss:
+        res["set_window_miss_rate_all"] = {**{name: float(m.mean()) for name, m in cov_miss.items()},
+                                           "calibration": cov_label}
     res["shuffled_speed_quintile_edges_m_s"] = [round(float(x), 4) for x in speed_edges]
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
     res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
@@ -410,14 +413,13 @@ def main() -> None:
           + ", ".join(f"{x:.2f}" for x in speed_edges) + " m/s): "
           + "; ".join(f"{d} " + " ".join(f"{a:.3f}" for a in res[d]["auroc_shuffled_by_speed_quintile"])  # type: ignore[index]
                       for d in ("slu_mot", "cov_trace", "mahalanobis", "von_neumann_ratio")))
-    if coverage:
-        sets_ = list(res["set_window_miss_rate_all"])[:-1]  # type: ignore[arg-type]
-        print("occupancy window miss rate (any joint/step outside its set; " + str(coverage["calibration"]) + "): "
-              + "all windows " + ", ".join(f"{n} {res['set_window_miss_rate_all'][n]:.3f}" for n in sets_))  # type: ignore[index]
+    if cov_miss:
+        print(f"occupancy window miss rate (any joint/step outside its set; {cov_label}): all windows "
+              + ", ".join(f"{n} {m.mean():.3f}" for n, m in cov_miss.items()))
         for det in ("slu_mot", "cov_trace", "mahalanobis"):
             print(f"  on the windows {det} passes: " + ", ".join(
-                f"{n} {v:.3f}" if (v := res[det].get(f"set_window_miss_rate_passed_{n.split('_')[0]}")) is not None  # type: ignore[union-attr]
-                else f"{n} -" for n in sets_))
+                f"{n} {v:.3f}" if (v := res[det].get(f"set_window_miss_rate_passed_{n.split('_')[0]}")) is not None  # type: ignore[attr-defined]
+                else f"{n} -" for n in cov_miss))
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
     print(f"wrote {args.out} and {plot_path}")
 

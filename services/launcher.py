@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,7 +40,7 @@ def _die_with_parent() -> None:
         pass
 
 
-def _child_setup(nice: int):  # type: ignore[no-untyped-def]
+def _child_setup(nice: int) -> Callable[[], None]:
     def setup() -> None:
         _die_with_parent()
         if nice:

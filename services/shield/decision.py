@@ -112,8 +112,9 @@ def decide(streams: list[StreamState], now: float, now_mono: float, producer_ali
     verdicts = [v for v in (assess_stream(s, now, now_mono, robot, cfg) for s in streams) if v is not None]
     clearances = [v.clearance_m for v in verdicts if v.clearance_m is not None]
     ages = [v.data_age_s for v in verdicts if v.data_age_s is not None]
-    summary: dict[str, Any] = dict(clearance_m=min(clearances) if clearances else None, data_age_s=max(ages) if ages else None,
-                   data_stamp=min((v.data_stamp for v in verdicts if v.data_stamp), default=0.0))
+    summary: dict[str, Any] = dict(clearance_m=min(clearances) if clearances else None,
+                                   data_age_s=max(ages) if ages else None,
+                                   data_stamp=min((v.data_stamp for v in verdicts if v.data_stamp), default=0.0))
     if not verdicts:
         return Verdict("STOP", "no_data", "no occupancy received", **summary), verdicts
     if cfg.require_producer and not producer_alive:
@@ -157,7 +158,7 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
             h = HumanSet.from_occupancy(s.rec.msg).worst_case()
             trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
     summary: dict[str, Any] = dict(data_age_s=max(ages) if ages else None,
-                   data_stamp=min((t.data_stamp for t in trusted), default=0.0))
+                                   data_stamp=min((t.data_stamp for t in trusted), default=0.0))
     if not trusted and not failures:
         return Verdict("STOP", "no_data", "no occupancy received", **summary), None
     if failures and (cfg.degraded_policy == "stop" or not trusted or
