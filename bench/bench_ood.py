@@ -10,6 +10,8 @@ Detectors: SLU (paper formula, folded online path), SLU sketch-space residual, t
 low-rank score at the same k (isolates the sketch), ||J||^2 alone, predicted-covariance magnitude
 (trace of the predicted Sigma at the reduced step/joints), readout-feature Mahalanobis, and, as a
 reference built for the shuffle only, the inputs' von Neumann ratio (how visible the shuffle is at all).
+Row ``slu_sentinel``: the same SLU, but over the GT-trained twin of f_mot (``--slu-model`` of the motion
+service; models/README.md), with its own basis and tau from the same S11 windows; skipped when absent.
 What a miss costs: on separate S5 windows with their real continuation (each OOD set built the same way),
 the window miss rate of the motion service's conformal sets (any joint/step outside its sphere), over
 all windows and over those each detector passes (``set_window_miss_rate_*``).
@@ -47,6 +49,8 @@ from services.motion.slu_motion import (
     CAL_SUBJECTS,
     DEFAULT_BASIS_PATH,
     EPS_OOD,
+    SENTINEL_BASIS_PATH,
+    SENTINEL_MODEL_PATH,
     GGN_SUBJECTS,
     TEST_SUBJECTS,
     batches_of,
@@ -187,9 +191,10 @@ def latency_ms(fn: Callable[[np.ndarray, np.ndarray], float], poses: np.ndarray,
 
 
 def detector_latencies(model_path: Path, basis_path: Path, lp: np.ndarray, lc: np.ndarray, mu: np.ndarray,
-                       prec: np.ndarray) -> dict[str, dict[str, float]]:
+                       prec: np.ndarray, sentinel: tuple[Path, Path] | None = None) -> dict[str, dict[str, float]]:
     """Per-window latency of the online detectors (one thread), p50/p99 over the given windows."""
     torch.set_num_threads(1)
+    extra = {"slu_sentinel": latency_ms(build_slu_scorer(*sentinel), lp, lc)} if sentinel else {}
     online = build_slu_scorer(model_path, basis_path)
     rm, sketched = online.model, online.scorer
     wp = WorldPredictor(load_model(model_path)).eval()
@@ -212,7 +217,7 @@ def detector_latencies(model_path: Path, basis_path: Path, lp: np.ndarray, lc: n
         return float(sketched.score_jacobian(jacobian(rm, b), "sketch")[0])
 
     return {"slu_mot": latency_ms(online, lp, lc), "slu_mot_sketch_path": latency_ms(sketch_online, lp[:50], lc[:50]),
-            "cov_trace": latency_ms(cov_trace_online, lp, lc), "mahalanobis": latency_ms(maha_online, lp, lc)}
+            "cov_trace": latency_ms(cov_trace_online, lp, lc), "mahalanobis": latency_ms(maha_online, lp, lc), **extra}
 
 
 def main() -> None:
@@ -222,6 +227,9 @@ def main() -> None:
     ap.add_argument("--n-test", type=int, default=1000, help="S5 windows per set (seeded subsample)")
     ap.add_argument("--n-cal", type=int, default=2000, help="S11 calibration windows")
     ap.add_argument("--rebuild", action="store_true")
+    ap.add_argument("--sentinel-model", type=Path, default=SENTINEL_MODEL_PATH,
+                    help="GT-trained twin of f_mot for the slu_sentinel row (skipped if the file is absent)")
+    ap.add_argument("--sentinel-basis", type=Path, default=SENTINEL_BASIS_PATH)
     ap.add_argument("--calibration", type=Path, default=Path(DEFAULT_CALIBRATION),
                     help="conformal set artefact for the set-coverage check (the motion service's default)")
     ap.add_argument("--out", type=Path, default=RESULTS)
@@ -232,6 +240,12 @@ def main() -> None:
     online = build_slu_scorer(args.model, args.basis)
     basis = online.scorer.basis
     tau_art = online.tau
+    sentinel_paths = (args.sentinel_model, args.sentinel_basis) if args.sentinel_model.is_file() else None
+    if sentinel_paths:
+        ensure_artefacts(*sentinel_paths, args.rebuild)
+        sentinel = build_slu_scorer(*sentinel_paths)
+    else:
+        print(f"slu_sentinel row skipped: no {args.sentinel_model}")
     core = load_model(args.model)
     rm = online.model
     k_in = core.cfg.k_in
@@ -279,6 +293,10 @@ def main() -> None:
             out["cov_trace"].append(torch.diagonal(sig[:, step, sel], dim1=-2, dim2=-1).sum((1, 2)).double().numpy())
             d = rm.readout_features(batch[0]).double().numpy() - mu
             out["mahalanobis"].append(np.einsum("bi,ij,bj->b", d, prec, d))
+            if sentinel_paths:
+                sb = sentinel.model.prepare(*xb)
+                out.setdefault("slu_sentinel", []).append(
+                    sentinel.scorer.score_jacobian(jacobian(sentinel.model, sb), "paper").double().numpy())
         res_ = {k: np.concatenate(v) for k, v in out.items()}
         res_["von_neumann_ratio"] = von_neumann_ratio(x[0].double().numpy())
         # extra row: per-sample normalised paper score (fraction of ||J||^2 outside the data subspace)
@@ -316,7 +334,7 @@ def main() -> None:
     lp = cal[0][:200].numpy().astype(np.float64)
     lc = cal[1][:200].numpy().astype(np.float64)
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        lat = pool.submit(detector_latencies, args.model, args.basis, lp, lc, mu, prec).result()
+        lat = pool.submit(detector_latencies, args.model, args.basis, lp, lc, mu, prec, sentinel_paths).result()
 
     # ---------------------------------------------------------------- metrics
     speed = np.linalg.norm(np.diff(test_obs, axis=1), axis=-1).mean(axis=(1, 2)) * FPS  # m/s, GT window
@@ -364,6 +382,11 @@ def main() -> None:
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
     res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
     res["slu_mot"]["negative_score_fraction_id"] = float((scores["id"]["slu_mot"] < 0).mean())  # type: ignore[index]
+    if sentinel_paths:
+        res["slu_sentinel"]["tau_artefact"] = sentinel.tau.tau if sentinel.tau else None  # type: ignore[index]
+        res["slu_sentinel"]["network"] = (  # type: ignore[index]
+            f"{args.sentinel_model.name} (sha256 {sha256_file(args.sentinel_model)[:12]}): GT-trained twin of f_mot, "
+            f"basis {args.sentinel_basis.name}; not the predictor")
     res["sketch_vs_dense_pearson"] = float(np.corrcoef(
         np.concatenate([scores[k]["slu_mot"] for k in sets]), np.concatenate([scores[k]["dense_le"] for k in sets]))[0, 1])
     res["residual_vs_dense_pearson"] = float(np.corrcoef(
@@ -389,8 +412,9 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2) + "\n")
     plot_path = args.out.with_name(args.out.stem + "_scores.png")
-    plot_shuffle_by_speed(scores, {d: res[d]["tau"] for d in ("slu_mot", "von_neumann_ratio")},  # type: ignore[index]
-                          speed_bin, speed_edges, plot_path)
+    plotted = ("slu_mot", "slu_sentinel", "von_neumann_ratio") if sentinel_paths else ("slu_mot", "von_neumann_ratio")
+    plot_shuffle_by_speed(scores, {d: res[d]["tau"] for d in plotted},  # type: ignore[index]
+                          speed_bin, speed_edges, plot_path, plotted)
 
     print(f"bench-ood ({args.model.name}; S5 subsample {args.n_test} windows/set, S11 n_cal "
           f"{res['setup']['n_cal']}, eps_OOD {EPS_OOD})")  # type: ignore[index]
@@ -412,11 +436,13 @@ def main() -> None:
     print("AUROC shuffled by source-window speed quintile (edges "
           + ", ".join(f"{x:.2f}" for x in speed_edges) + " m/s): "
           + "; ".join(f"{d} " + " ".join(f"{a:.3f}" for a in res[d]["auroc_shuffled_by_speed_quintile"])  # type: ignore[index]
-                      for d in ("slu_mot", "cov_trace", "mahalanobis", "von_neumann_ratio")))
+                      for d in ("slu_mot", "slu_sentinel", "cov_trace", "mahalanobis", "von_neumann_ratio") if d in res))
     if cov_miss:
         print(f"occupancy window miss rate (any joint/step outside its set; {cov_label}): all windows "
               + ", ".join(f"{n} {m.mean():.3f}" for n, m in cov_miss.items()))
-        for det in ("slu_mot", "cov_trace", "mahalanobis"):
+        for det in ("slu_mot", "slu_sentinel", "cov_trace", "mahalanobis"):
+            if det not in res:
+                continue
             print(f"  on the windows {det} passes: " + ", ".join(
                 f"{n} {v:.3f}" if (v := res[det].get(f"set_window_miss_rate_passed_{n.split('_')[0]}")) is not None  # type: ignore[attr-defined]
                 else f"{n} -" for n in cov_miss))

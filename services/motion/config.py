@@ -73,6 +73,11 @@ class MotionSettings(BaseSettings):
                                  "empty: none, every input counts as in distribution")
     slu_artefact: str = Field("", description="SLU_mot basis artefact (empty: models/slu_mot.pt); its calibrated "
                                               "tau is the sibling <stem>_tau.json")
+    slu_model: str = Field("", description="network SLU_mot linearises (empty: model_path, the predictor itself, "
+                                           "as the paper); models/motion_sentinel_j13.pt with slu_artefact "
+                                           "models/slu_sentinel.pt: the GT-trained twin, which reacts more to "
+                                           "time-shuffled windows (models/README.md); the artefact must be "
+                                           "built for this network")
     tau_mot: float | None = Field(None, description="SLU_mot threshold (score <= tau is ID); empty: the "
                                                     "scorer's calibrated tau artefact (never hand-set)")
     hold_last_pose: bool = Field(True, description="DEVIATION from Algorithm 1 line 10 (pipeline.py): a NaN M[0] "

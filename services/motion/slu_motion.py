@@ -10,6 +10,12 @@ the training's simulated triangulation (``simulate_estimated_inputs``), i.e. wha
 Online: ``build_slu_scorer(model_path, artefact_path)(H poses, H covs) -> float``; the motion service
 loads it with ``--slu services.motion.slu_motion:slu_from_settings`` and takes tau_mot from the
 scorer's ``tau`` (the calibrated ``<stem>_tau.json``) unless ``--tau-mot`` is given.
+
+Which network: by default f_mot itself (the paper). Optionally a *sentinel*: a twin of f_mot trained on
+GT inputs only (``python -m services.motion.training --profile sentinel --stage 1``), which never
+predicts; its SLU reacts to time-shuffled windows that the noise-robust f_mot has learnt to ignore
+(``--slu-model models/motion_sentinel_j13.pt --slu-artefact models/slu_sentinel.pt``; build its
+artefacts with ``all --model models/motion_sentinel_j13.pt --out models/slu_sentinel.pt``).
 """
 from __future__ import annotations
 
@@ -35,6 +41,8 @@ from shared.artefacts import update_manifest
 log = logging.getLogger(__name__)
 DEFAULT_BASIS_PATH = MODELS_DIR / "slu_mot.pt"
 DEFAULT_TAU_PATH = MODELS_DIR / "slu_mot_tau.json"
+SENTINEL_MODEL_PATH = MODELS_DIR / "motion_sentinel_j13.pt"
+SENTINEL_BASIS_PATH = MODELS_DIR / "slu_sentinel.pt"
 GGN_SUBJECTS = ("S1", "S6", "S7", "S8", "S9")
 CAL_SUBJECTS = ("S11",)
 TEST_SUBJECTS = ("S5",)
@@ -148,10 +156,14 @@ def build_slu_scorer(model_path: str | os.PathLike[str] | None = None,
 
 
 def slu_from_settings(settings: Any) -> MotionSluScorer:
-    """Factory for ``MotionSettings.slu``: ``settings.model_path`` + ``settings.slu_artefact`` (env
-    ``HRC_MOTION_SLU_ARTEFACT``); the service takes tau_mot from ``scorer.tau`` unless --tau-mot is given."""
+    """Factory for ``MotionSettings.slu``: the network ``settings.slu_model`` (empty: ``settings.model_path``,
+    the predictor) + ``settings.slu_artefact`` (env ``HRC_MOTION_SLU_ARTEFACT``); the service takes tau_mot
+    from ``scorer.tau`` unless --tau-mot is given."""
     artefact = getattr(settings, "slu_artefact", "") or os.environ.get("HRC_MOTION_SLU_ARTEFACT") or None
-    scorer = build_slu_scorer(getattr(settings, "model_path", "") or None, artefact)
+    network = getattr(settings, "slu_model", "") or getattr(settings, "model_path", "") or None
+    scorer = build_slu_scorer(network, artefact)
+    log.info("SLU_mot linearises %s (%s)", network or DEFAULT_MODEL_PATH,
+             "the predictor" if not getattr(settings, "slu_model", "") else "a separate network, not the predictor")
     given = getattr(settings, "tau_mot", None)
     if scorer.tau is None:
         log.warning("SLU_mot: no calibrated tau artefact next to %s", artefact or DEFAULT_BASIS_PATH)

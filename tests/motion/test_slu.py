@@ -276,3 +276,38 @@ def test_online_hook_nan_is_ood(tmp_path) -> None:  # type: ignore[no-untyped-de
     bad = p[0].double().numpy().copy()
     bad[3, 2, 1] = np.nan
     assert math.isnan(hook(bad, c[0].double().numpy()))
+
+
+def test_service_slu_model_picks_the_linearised_network(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """--slu-model: SLU_mot linearises that network (the sentinel), not the predictor; a basis built for
+    one network is refused for the other (the sha256 check), so a mismatch can never score silently."""
+    from services.motion.config import MotionSettings
+    from services.motion.ood_threshold import calibrate_threshold
+    from services.motion.slu import sha256_file
+    from services.motion.slu_motion import slu_from_settings
+
+    paths = {}
+    for name, seed in (("predictor", 3), ("sentinel", 4)):
+        core = _core(seed)
+        paths[name] = tmp_path / f"{name}.pt"
+        torch.save({"model": core.state_dict(), "model_config": core.cfg.model_dump()}, paths[name])
+    sentinel = _core(4)
+    rm = MotionReducedModel(sentinel)
+    basis = build_basis(rm, [rm.prepare(*_windows(20, 5))], k=5, s=600, seed=0, progress=False,
+                        extra={"motion_model_sha256": sha256_file(paths["sentinel"])})
+    basis.save(tmp_path / "slu_sentinel.pt")
+    thr = calibrate_threshold(np.linspace(0.0, 1.0, 40), 0.05, scorer_id="t", calibration="t")
+    thr.save(tmp_path / "slu_sentinel_tau.json")
+    spec = "services.motion.slu_motion:slu_from_settings"
+    scorer = slu_from_settings(MotionSettings(slu=spec, model_path=str(paths["predictor"]),
+                                              slu_model=str(paths["sentinel"]),
+                                              slu_artefact=str(tmp_path / "slu_sentinel.pt")))
+    assert all(torch.equal(a, b) for a, b in zip(scorer.core.state_dict().values(), sentinel.state_dict().values(),
+                                                  strict=True))
+    assert scorer.tau == thr
+    p, c, _ = _windows(1, 6)
+    expect = float(SluScorer(rm, basis).score(p, c, torch.ones(1, 50))[0])
+    assert math.isclose(scorer(p[0].double().numpy(), c[0].double().numpy()), expect, rel_tol=1e-4, abs_tol=1e-6)
+    with pytest.raises(ValueError, match="another motion model"):
+        slu_from_settings(MotionSettings(slu=spec, model_path=str(paths["predictor"]),
+                                         slu_artefact=str(tmp_path / "slu_sentinel.pt")))

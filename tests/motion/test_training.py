@@ -120,3 +120,37 @@ def test_model_options_replace_validated_fields_and_refuse_unknown_ones() -> Non
 def test_model_options_are_refused_for_a_stage_that_loads_its_model() -> None:
     with pytest.raises(ValueError, match="takes its model config"):
         run_stage("deployment", 3, model_options={"embed_norm": "false"})
+
+
+def test_sentinel_profile_is_the_deployment_stage1_on_gt_inputs_without_embed_norm() -> None:
+    """The SLU sentinel: deployment protocol and stage 1, only the two documented differences."""
+    dep, sen = profile("deployment"), profile("sentinel")
+    assert sen.protocol == "deployment" == dep.protocol and sen.final_stage == 1 and sorted(sen.stages) == [1]
+    assert sen.model.embed_norm is False and dep.model.embed_norm is True
+    assert sen.model.model_copy(update={"embed_norm": True}) == dep.model
+    assert sen.stages[1].estimated_input_fraction == 0.0 < dep.stages[1].estimated_input_fraction
+    same = {"description", "estimated_input_fraction"}
+    assert sen.stages[1].model_dump(exclude=same) == dep.stages[1].model_dump(exclude=same)
+    assert (sen.train_subjects, sen.valid_subjects, sen.augment, sen.seed) == (
+        dep.train_subjects, dep.valid_subjects, dep.augment, dep.seed)
+
+
+def test_ship_one_stage_profile_writes_one_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from services.motion.learned_predictor import load_model
+    from services.motion.training.loop import stage_dir
+    from services.motion.training.ship import ship
+
+    prof = profile("sentinel")
+    model = DCTFormer(prof.model)
+    src = stage_dir(tmp_path / "runs", "sentinel", 1)
+    src.mkdir(parents=True)
+    torch.save({"model": model.state_dict(), "model_config": prof.model.model_dump()}, src / "best.pt")
+    (src / "config.json").write_text(json.dumps({"stage": 1}))
+    (src / "result.json").write_text(json.dumps({"best": {"mpjpe_mm": 1.0}}))
+    written = ship("sentinel", tmp_path / "runs", tmp_path / "models")
+    assert [p.name for p in written] == ["motion_sentinel_j13.pt"]
+    back = load_model(written[0])
+    assert back.cfg.embed_norm is False
+    assert all(torch.equal(a, b) for a, b in zip(back.state_dict().values(), model.state_dict().values(), strict=True))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--profile", default="deployment", choices=["deployment", "literature"])
+    parser.add_argument("--profile", default="deployment", choices=["deployment", "literature", "sentinel"])
     parser.add_argument("--stage", type=int, required=True)
     parser.add_argument("--data-dir", default=None, help="H3.6M folder (else $HRC_H36M_DIR)")
     parser.add_argument("--run-dir", type=Path, default=None)

@@ -1,7 +1,8 @@
 """Training configuration: one pydantic model per stage, stages as data, two profiles.
 
-Profiles: ``deployment`` (J=13, world coordinates; stages 1-4) and ``literature`` (J=22, root
-removed; stages 1-3). Steps/batches sized for the 2-core CPU (motion_model.md §3); both profiles
+Profiles: ``deployment`` (J=13, world coordinates; stages 1-4), ``literature`` (J=22, root
+removed; stages 1-3) and ``sentinel`` (the deployment protocol, stage 1 on GT inputs only: a twin
+network whose SLU score reacts to a time-shuffled window; it never predicts, docs/motion_model.md). Steps/batches sized for the 2-core CPU (motion_model.md §3); both profiles
 train on two threads (HRC_TORCH_THREADS). The machine is shared, and under load throughput halves, so
 every stage also has a wall-clock budget: the LR/λ schedules run on progress
 p = max(step/steps, minutes/budget) and the stage ends at p = 1. On a quiet machine the step
@@ -62,7 +63,8 @@ class AugmentConfig(BaseModel):
 
 
 class ProfileConfig(BaseModel):
-    name: Literal["literature", "deployment"]
+    name: Literal["literature", "deployment", "sentinel"]
+    protocol: Literal["literature", "deployment"] = Field(description="data protocol (windows.load_sequences)")
     model: MotionModelConfig
     train_subjects: tuple[str, ...] = ("S1", "S6", "S7", "S8", "S9")
     valid_subjects: tuple[str, ...] = ("S11",)
@@ -123,7 +125,7 @@ def profile(name: str) -> ProfileConfig:
     """The named training profile (config data; the loop is the same for all)."""
     if name == "deployment":
         return ProfileConfig(
-            name="deployment",
+            name="deployment", protocol="deployment",
             # embed_norm=True kept (the embed_norm=False retrain is in docs/motion_model.md). The
             # literature profile's velocity ramp + readout offset make a sharp model that is not robust
             # to triangulated inputs when stage 1 sees GT only (S11 estimated-input MPJPE 111.6 mm);
@@ -142,7 +144,7 @@ def profile(name: str) -> ProfileConfig:
         )
     if name == "literature":
         return ProfileConfig(
-            name="literature",
+            name="literature", protocol="literature",
             # embed_norm=False: A/B on this CPU (1,200 steps, S11 val, 22 joints, one thread each):
             # 13.3 / 63.4 mm at 80 / 400 ms against 16.3 / 67.0 with embed_norm=True (same speed);
             # dct_k=50 instead of 25 was worse (17.2 / 68.2) and 1.7x slower per step.
@@ -163,7 +165,19 @@ def profile(name: str) -> ProfileConfig:
             final_stage=3,
             threads=int(os.environ.get("HRC_TORCH_THREADS", "2")),
         )
-    raise ValueError(f"unknown profile {name!r}; use 'deployment' or 'literature'")
+    if name == "sentinel":
+        # The deployment profile's stage 1 with embed_norm=False and GT inputs only: of the stage-1
+        # variants tried (docs/motion_model.md, the 2x2), the only one whose readout SLU separates
+        # time-shuffled S11 windows well (AUROC 0.932 vs 0.915 for the shipped stage 1). Not robust to
+        # triangulated inputs (116 mm on estimated S11 windows), so it never predicts: it only feeds
+        # the optional SLU sentinel of the motion service (slu_motion.py).
+        dep = profile("deployment")
+        stage1 = dep.stages[1].model_copy(update={
+            "estimated_input_fraction": 0.0,
+            "description": "deterministic base predictor: MPJPE + velocity loss, GT inputs"})
+        return dep.model_copy(update={"name": "sentinel", "model": dep.model.model_copy(update={"embed_norm": False}),
+                                      "stages": {1: stage1}, "final_stage": 1})
+    raise ValueError(f"unknown profile {name!r}; use 'deployment', 'literature' or 'sentinel'")
 
 
 def with_model_options(prof: ProfileConfig, options: dict[str, str]) -> ProfileConfig:

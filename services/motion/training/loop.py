@@ -222,8 +222,8 @@ def run_stage(
     log.info("profile %s stage %d: %s", prof_name, stage_no, st.model_dump())
 
     length = prof.model.k_in + prof.model.k_pred
-    train = WindowBank(load_sequences(prof.train_subjects, prof.name, prof.phases, data_dir), length)
-    valid_bank = WindowBank(load_sequences(prof.valid_subjects, prof.name, prof.phases, data_dir), length)
+    train = WindowBank(load_sequences(prof.train_subjects, prof.protocol, prof.phases, data_dir), length)
+    valid_bank = WindowBank(load_sequences(prof.valid_subjects, prof.protocol, prof.phases, data_dir), length)
     vidx = np.sort(np.random.default_rng(7).choice(len(valid_bank), prof.valid_windows, replace=False))
     valid = torch.from_numpy(valid_bank.gather(vidx))
     log.info("train windows %d, validation windows %d", len(train), valid.shape[0])

@@ -2,7 +2,8 @@
 
 ``python -m services.motion.training.ship --profile deployment`` ->
 models/motion_deployment_j13_stage1.pt and models/motion_deployment_j13.pt (final);
-``--profile literature`` -> models/motion_literature_j22{_stage1,}.pt. Updates models/SHA256SUMS.
+``--profile literature`` -> models/motion_literature_j22{_stage1,}.pt; ``--profile sentinel`` (one
+stage) -> models/motion_sentinel_j13.pt. Updates models/SHA256SUMS.
 """
 from __future__ import annotations
 
@@ -29,7 +30,9 @@ def ship(prof_name: str, run_dir: Path = DEFAULT_RUN_DIR, models_dir: Path = MOD
     prof = profile(prof_name)
     models_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
-    for stage, is_stage1 in ((1, True), (prof.final_stage, False)):
+    # a one-stage profile (sentinel) ships one file: its stage 1 is its final model
+    shipped = ((1, True), (prof.final_stage, False)) if prof.final_stage != 1 else ((1, False),)
+    for stage, is_stage1 in shipped:
         src = stage_dir(run_dir, prof_name, stage) / "best.pt"
         ck = torch.load(src, map_location="cpu", weights_only=False)
         cfg = json.loads((src.parent / "config.json").read_text())
@@ -45,7 +48,7 @@ def ship(prof_name: str, run_dir: Path = DEFAULT_RUN_DIR, models_dir: Path = MOD
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--profile", default="deployment", choices=["deployment", "literature"])
+    parser.add_argument("--profile", default="deployment", choices=["deployment", "literature", "sentinel"])
     parser.add_argument("--run-dir", type=Path, default=DEFAULT_RUN_DIR)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
