@@ -94,6 +94,9 @@ services:
       HRC_MOTION_V_MAX: "2.0"            # 1.6 reproduces the paper; 2.0 is the deployment default
       HRC_MOTION_PREDICTOR: learned      # or constant_velocity (then HRC_MOTION_MODE: iso13855)
       HRC_MOTION_MODE: conformal
+      # tau_mot calibrated on the simulated camera + 2D detector chain (services/motion/chain_calibration.py);
+      # with real cameras, remove it (or calibrate on your own recordings)
+      HRC_MOTION_SLU_TAU: models/slu_mot_tau_simchain.json
 
   shield:
     <<: *service

@@ -10,6 +10,10 @@ Detectors: SLU (paper formula, folded online path), SLU sketch-space residual, t
 low-rank score at the same k (isolates the sketch), ||J||^2 alone, predicted-covariance magnitude
 (trace of the predicted Sigma at the reduced step/joints), readout-feature Mahalanobis, and, as a
 reference built for the shuffle only, the inputs' von Neumann ratio (how visible the shuffle is at all).
+Through the simulated chain (key ``simulated_chain``): the same S5 windows, ID and time-shuffled, rendered by
+the embedded pipeline's own 2D + 3D stages (virtual rig, SIMULATED detector at its default noise, stereo
+triangulation; ``services/motion/chain_calibration.py``) instead of the training's input simulation, scored
+by SLU_mot against the chain-calibrated tau the launcher uses and against the shipped one.
 Row ``slu_sentinel``: the same SLU, but over the GT-trained twin of f_mot (``--slu-model`` of the motion
 service; models/README.md), with its own basis and tau from the same S11 windows; skipped when absent.
 What a miss costs: on separate S5 windows with their real continuation (each OOD set built the same way),
@@ -33,6 +37,7 @@ import numpy as np
 import torch
 from scipy.stats import rankdata
 
+from services.motion.chain_calibration import DEFAULT_CHAIN_TAU_PATH, SimulatedChain
 from services.motion.config import DEFAULT_CALIBRATION
 from services.motion.conformal import (
     CalibrationArtefact,
@@ -43,15 +48,23 @@ from services.motion.conformal import (
 )
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
 from services.motion.model import WorldPredictor
-from services.motion.ood_threshold import conformal_quantile
-from services.motion.slu import SluBasis, SluScorer, build_basis, jacobian, peak_rss_mb, sha256_file
+from services.motion.ood_threshold import OodThreshold, conformal_quantile
+from services.motion.service import pose_is_valid
+from services.motion.slu import (
+    SluBasis,
+    SluScorer,
+    build_basis,
+    jacobian,
+    peak_rss_mb,
+    sha256_file,
+)
 from services.motion.slu_motion import (
     CAL_SUBJECTS,
     DEFAULT_BASIS_PATH,
     EPS_OOD,
+    GGN_SUBJECTS,
     SENTINEL_BASIS_PATH,
     SENTINEL_MODEL_PATH,
-    GGN_SUBJECTS,
     TEST_SUBJECTS,
     batches_of,
     build,
@@ -61,6 +74,8 @@ from services.motion.slu_motion import (
     heldout_training_windows,
     sample_windows,
 )
+from shared.codec import decode
+from shared.messages import Pose3D
 
 RESULTS = Path(__file__).resolve().parent / "results" / "ood.json"
 CACHE = Path(__file__).resolve().parents[1] / "runs" / "slu"
@@ -163,6 +178,22 @@ def window_misses(wp: Callable[..., tuple[torch.Tensor, torch.Tensor]], art: Cal
             radii = conformal_radii(sig.numpy(), art)
             out.append(~covered(future[lo:lo + 256], mu.double().numpy(), radii).all(axis=(1, 2)))
     return np.concatenate(out)
+
+
+def through_chain(chain: SimulatedChain, obs: np.ndarray, rng: np.random.Generator, shuffle: bool,
+                  id_offset: int) -> Inputs:
+    """GT windows [B, K, J, 3] (optionally time-shuffled) -> the all-valid windows as the live motion service
+    gets them from the simulated chain (placed at the cell's replay spot, x = 2 m)."""
+    poses, covs = [], []
+    for i, w in enumerate(obs):
+        w = w[rng.permutation(w.shape[0])] if shuffle else w
+        placed = w + np.array([2.0, 0.0, 0.0]) - np.r_[w[-1, [7, 8], :2].mean(axis=0), 0.0]  # last hip centre
+        msgs = [decode(Pose3D, m) for m in chain.pose_stream(placed, id_offset + i, i * 100)]
+        if all(pose_is_valid(m, 1.0) for m in msgs):
+            poses.append(np.stack([m.joints for m in msgs]))  # type: ignore[misc]
+            covs.append(np.stack([m.covs for m in msgs]))  # type: ignore[misc]
+    p = torch.as_tensor(np.stack(poses), dtype=torch.float32)
+    return p, torch.as_tensor(np.stack(covs), dtype=torch.float32), torch.ones(p.shape[:2])
 
 
 def ensure_artefacts(model_path: Path, basis_path: Path, rebuild: bool) -> None:
@@ -328,6 +359,14 @@ def main() -> None:
         cov_miss = {name: window_misses(wp, art, x, fut) for name, (x, fut) in fsets.items()}
         cov_label = f"{args.calibration.name} ({art.id}, eps {art.epsilon})"
 
+    # ---------------------------------------------------------------- through the simulated chain
+    chain = SimulatedChain("detector", seed=3)
+    chain_obs = sample_windows(TEST_SUBJECTS, min(args.n_test, 600), 11, k_in)
+    crng = np.random.default_rng(5)
+    chain_sets = {name: through_chain(chain, chain_obs, crng, name == "shuffled", 1000 * j)
+                  for j, name in enumerate(("id", "shuffled"))}
+    chain_scores = {name: np.asarray(sketched.score(*x), dtype=np.float64) for name, x in chain_sets.items()}
+
     # ---------------------------------------------------------------- latency (one window, one thread)
     # in a fresh process that holds only the detectors, as the motion service does: timed in this
     # process (GBs of windows and Jacobians resident) the figures pick up page-fault noise
@@ -378,6 +417,19 @@ def main() -> None:
     if cov_miss:
         res["set_window_miss_rate_all"] = {**{name: float(m.mean()) for name, m in cov_miss.items()},
                                            "calibration": cov_label}
+    tau_chain = OodThreshold.load(DEFAULT_CHAIN_TAU_PATH) if DEFAULT_CHAIN_TAU_PATH.is_file() else None
+    ci, cs = chain_scores["id"], chain_scores["shuffled"]
+    res["simulated_chain"] = {
+        "what": "SLU_mot on S5 windows rendered by the simulated camera + 2D detector (default noise) + triangulation, "
+                "all-valid windows only; the live motion service's inputs under make run",
+        "n_id": int(ci.size), "n_shuffled": int(cs.size), "auroc_shuffled": auroc(ci, cs),
+        "tau_chain": tau_chain.tau if tau_chain else None,
+        "false_alarm_rate_tau_chain": float((ci > tau_chain.tau).mean()) if tau_chain else None,
+        "tpr_shuffled_tau_chain": float((cs > tau_chain.tau).mean()) if tau_chain else None,
+        "tau_training_inputs": tau_art.tau if tau_art else None,
+        "false_alarm_rate_tau_training_inputs": float((ci > tau_art.tau).mean()) if tau_art else None,
+        "tpr_shuffled_tau_training_inputs": float((cs > tau_art.tau).mean()) if tau_art else None,
+    }
     res["shuffled_speed_quintile_edges_m_s"] = [round(float(x), 4) for x in speed_edges]
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
     res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
@@ -398,7 +450,7 @@ def main() -> None:
     res["basis"]["memory_mb_u_s"] = basis.u_s.size * 4 / 2**20  # type: ignore[index]
     res["basis"]["memory_mb_folded_online"] = online.scorer.a.numel() * 4 / 2**20  # type: ignore[index]
     res["setup"] = {
-        "eps_ood": EPS_OOD, "n_cal": int(len(scores["cal"]["slu_mot"])), "n_test_per_set": int(args.n_test),
+        "eps_ood": EPS_OOD, "n_cal": len(scores["cal"]["slu_mot"]), "n_test_per_set": int(args.n_test),
         "calibration": f"{CAL_SUBJECTS} windows through simulate_estimated_inputs",
         "id_test": f"{TEST_SUBJECTS} seeded subsample of {args.n_test} stride-1 windows (of all S5 windows)",
         "ood_sets": {"shuffled": "input frames randomly permuted", "noisy": f"+{NOISE_M} m iid position noise",
@@ -421,7 +473,7 @@ def main() -> None:
     print(f"{'detector':18s} {'AUROC shuf':>10s} {'AUROC noisy':>11s} {'AUROC 3x':>9s} {'FPR95 shuf':>10s} "
           f"{'false alarm':>11s} {'p50 ms':>7s}")
     for det, r in res.items():
-        if not isinstance(r, dict) or "auroc_shuffled" not in r:
+        if not isinstance(r, dict) or "auroc_noisy" not in r:  # detector rows only
             continue
         p50 = r.get("latency_ms_p50")
         print(f"{det:18s} {r['auroc_shuffled']:10.3f} {r['auroc_noisy']:11.3f} {r['auroc_heldout']:9.3f} "
@@ -446,6 +498,13 @@ def main() -> None:
             print(f"  on the windows {det} passes: " + ", ".join(
                 f"{n} {v:.3f}" if (v := res[det].get(f"set_window_miss_rate_passed_{n.split('_')[0]}")) is not None  # type: ignore[attr-defined]
                 else f"{n} -" for n in cov_miss))
+    sc = res["simulated_chain"]
+    if sc["tau_chain"] is not None:  # type: ignore[index]
+        print(f"through the simulated chain (live inputs; {sc['n_id']} ID / {sc['n_shuffled']} shuffled windows): "  # type: ignore[index]
+              f"SLU_mot AUROC shuffled {sc['auroc_shuffled']:.3f}; chain tau {sc['tau_chain']:.4g}: false alarms "  # type: ignore[index]
+              f"{sc['false_alarm_rate_tau_chain']:.3f}, shuffled caught {sc['tpr_shuffled_tau_chain']:.3f}; training-input tau "  # type: ignore[index]
+              f"{sc['tau_training_inputs']:.4g}: false alarms {sc['false_alarm_rate_tau_training_inputs']:.3f}, caught "  # type: ignore[index]
+              f"{sc['tpr_shuffled_tau_training_inputs']:.3f}")  # type: ignore[index]
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
     print(f"wrote {args.out} and {plot_path}")
 

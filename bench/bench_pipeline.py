@@ -20,6 +20,8 @@ the same angular error at this rig's focal length, log-normal spread 0.4, no unr
 iid per frame (training: AR(1), rho 0.7-0.9) and scaled per joint by COCO OKS constants (training:
 x1.5 at wrists/ankles). ``--noise detector`` keeps the detector's own defaults (~4x larger).
 Algorithm 1 runs with the documented ``hold_last_pose`` deviation (pipeline.py) unless ``--strict``.
+The chain and its tau_mot calibration on S11 are services/motion/chain_calibration.py (which also writes
+the artefact the launcher gives the live simulated pipeline, at the detector's default noise).
 """
 from __future__ import annotations
 
@@ -34,81 +36,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.camera.rig import calibration, sim_rig
-from services.camera.simulation.replay import ReplayMotion
+from services.motion.chain_calibration import SimulatedChain, chain_tau
 from services.motion.config import MotionSettings
 from services.motion.iso13855 import Iso13855Sets
-from services.motion.learned_predictor import DEFAULT_MODEL_PATH, LearnedPredictor, load_model
+from services.motion.learned_predictor import (
+    DEFAULT_MODEL_PATH,
+    LearnedPredictor,
+    load_model,
+)
 from services.motion.occupancy_builder import occupancy_message
 from services.motion.pipeline import Algorithm1
 from services.motion.service import pose_is_valid
-from services.motion.ood_threshold import calibrate_threshold
 from services.motion.slu_motion import DEFAULT_BASIS_PATH, EPS_OOD, build_slu_scorer
-from services.motion.windows import load_sequences
-from services.pose2d.config import Pose2DSettings
-from services.pose2d.detector import StereoInput
-from services.pose2d.simulated_detector import KAPPA, SimulatedDetector, person_box
-from services.motion.training.estimated_inputs import FOCAL_PX as TRAIN_FOCAL_PX
-from services.motion.training.estimated_inputs import MEDIAN_SIGMA_PX as TRAIN_SIGMA_PX
-from services.pose2d.stereo_pose import StereoPoseEstimator
 from shared.codec import decode, encode
 from shared.joints import NUM_JOINTS
-from shared.messages import MotionPrediction, Pose3D, SimTruth
-from shared.metrics import Counters
+from shared.messages import MotionPrediction, Pose3D
 
 RESULTS = Path(__file__).resolve().parent / "results" / "pipeline.json"
 PAPER = {3: (9.45, 85.48, 53.56), 10: (11.72, 82.10, 53.13), 50: (14.75, 75.29, 52.22)}
-CAMS = ["cam0", "cam1"]
-T0 = 1.7e9  # capture stamps (UNIX s) of the replay (past, so the wire check accepts them)
-
-
-def pose_stream(frames: np.ndarray, seq_id: int, detector: SimulatedDetector, est: StereoPoseEstimator,
-                rig: list, start_seq: int) -> list[bytes]:
-    """Encoded Pose3D messages of one placed sequence [T, 13, 3] through the simulated 2D stage."""
-    out = []
-    for k, joints in enumerate(frames):
-        proj = [c.project(joints) for c in rig]
-        stamp = T0 + seq_id * 1e4 + 0.04 * k
-        truth = SimTruth(seq=start_seq + k, stamp=stamp, human="h0", scenario="h36m_s5", joints=joints, cams=CAMS,
-                         joints2d=np.stack([p[0] for p in proj]), in_view=np.stack([p[2] for p in proj]),
-                         depth=np.stack([p[1] for p in proj]))
-        tick = StereoInput(stamp=stamp, seq=start_seq + k, cams=tuple(CAMS), truth=truth)
-        out.append(encode(est.estimate(tick, detector.detect(tick), "h0", "simulated")))
-    return out
-
-
-def chain_tau(seqs: list[tuple[np.ndarray, list[bytes]]], slu, settings: MotionSettings, stride: int):
-    """tau_mot as the conformal (1 - eps_OOD) quantile of SLU_mot on held-out S11 windows through the same
-    simulated chain (every ``stride``-th window whose K_I poses are all valid): the ID set the live
-    motion service is exchangeable with (the shipped tau was calibrated on the training's simulated inputs)."""
-    k_in = slu.core.cfg.k_in
-    poses, covs = [], []
-    for _, msgs in seqs:
-        dec = [decode(Pose3D, m) for m in msgs]
-        ok = np.array([pose_is_valid(m, settings.max_joint_var_m2) for m in dec])
-        for end in range(k_in, len(dec) + 1, stride):
-            if ok[end - k_in:end].all():
-                poses.append(np.stack([m.joints for m in dec[end - k_in:end]]))
-                covs.append(np.stack([m.covs for m in dec[end - k_in:end]]))
-    p = torch.as_tensor(np.stack(poses), dtype=torch.float32)
-    c = torch.as_tensor(np.stack(covs), dtype=torch.float32)
-    scores = slu.scorer.score(p, c, torch.ones(p.shape[:2]))
-    return calibrate_threshold(scores, EPS_OOD, scorer_id=slu.tau.scorer_id if slu.tau else "slu_mot",
-                               calibration=f"S11 through the simulated 2D stage + triangulation, {len(scores)} "
-                                           f"all-valid windows (stride {stride})")
-
-
-def training_noise_alpha(frames: np.ndarray, rig: list, margin: float) -> float:
-    """Detector alpha whose median 2-D std (over joints and frames) equals the stage-4 training's
-    4 px at f = 1000 px, at this rig's focal length (same angular error)."""
-    target = TRAIN_SIGMA_PX * float(rig[0].K[0, 0]) / TRAIN_FOCAL_PX
-    sizes = []
-    for cam in rig:
-        for joints in frames:
-            uv, _, in_view = cam.project(joints)
-            box = person_box(uv, in_view, margin)
-            sizes.append(float(np.sqrt(max((box[2] - box[0]) * (box[3] - box[1]), 1.0))))
-    return target / (float(np.median(KAPPA)) * float(np.median(sizes)))
 
 
 def run_nreq(n_req: int, seqs: list[tuple[np.ndarray, list[bytes]]], predictor: LearnedPredictor, slu, tau: float,
@@ -192,35 +137,12 @@ def main() -> None:
     tau = slu.tau.tau
     predictor = LearnedPredictor(load_model(args.model), name=f"dct_former:{args.model.stem}")
     settings = MotionSettings(hold_last_pose=not args.strict)
-    rig = sim_rig(CAMS)
-    calib = calibration(rig, stamp=T0)
-    p2 = Pose2DSettings(seed=args.seed)
-    if args.noise == "training":
-        probe = [ReplayMotion(s.positions, 25.0).frames[::25] for s in load_sequences(("S11",), "deployment")
-                 if s.phase == 0]
-        alpha = training_noise_alpha(np.concatenate(probe), rig, p2.box_margin)
-        p2 = Pose2DSettings(seed=args.seed, alpha=alpha, frame_log_sigma=0.4, offset_std_m=0.0,
-                            offset_frame_std_m=0.0)
-    detector = SimulatedDetector(p2, calib)
-    est = StereoPoseEstimator(calib, p2, Counters())
-
-    def streams(subject: str, offset: int) -> tuple[list[tuple[np.ndarray, list[bytes]]], int, int, int]:
-        out: list[tuple[np.ndarray, list[bytes]]] = []
-        total = used = 0
-        objs = [s for s in load_sequences((subject,), "deployment") if s.phase == 0]
-        for i, s in enumerate(objs):
-            total += len(s.positions)
-            frames = ReplayMotion(s.positions, 25.0).frames  # placed in the cell (root path centred at x=2 m)
-            if args.frames_per_seq:
-                frames = frames[: args.frames_per_seq]
-            used += len(frames)
-            out.append((frames, pose_stream(frames, offset + i, detector, est, rig, offset * 10**5 + used)))
-        return out, total, used, len(objs)
-
-    cal_seqs, _, cal_used, _ = streams("S11", 100)
-    thr = chain_tau(cal_seqs, slu, settings, stride=5)
+    chain = SimulatedChain(args.noise, args.seed)
+    p2 = chain.pose2d
+    cal_seqs, _, cal_used, _ = chain.streams("S11", 100, args.frames_per_seq)
+    thr = chain_tau(cal_seqs, slu, settings.max_joint_var_m2, stride=5)
     tau = thr.tau
-    seqs, total, used, n_seq = streams("S5", 0)
+    seqs, total, used, n_seq = chain.streams("S5", 0, args.frames_per_seq)
     t_stream = time.perf_counter() - t_start
 
     res: dict[str, object] = {}

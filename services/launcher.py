@@ -30,6 +30,18 @@ from shared.zenoh_session import DEFAULT_ROUTER, ZenohConfig, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
 PIPELINE = ("camera", "pose2d", "motion", "shield")
+SIM_CHAIN_TAU = "models/slu_mot_tau_simchain.json"  # services/motion/chain_calibration.py
+
+
+def simulated_chain_env(env: dict[str, str]) -> dict[str, str]:
+    """With the simulated camera and 2D detector (the embedded default), SLU_mot's tau calibrated on
+    that chain (``HRC_MOTION_SLU_TAU``): the training-input tau would flag ~1/3 of its in-distribution
+    windows. Any explicit choice (env or ``--slu-tau`` in ``--motion-args``, which wins) is kept."""
+    simulated = env.get("HRC_CAMERA_BACKEND", "sim") == "sim" and env.get("HRC_POSE2D_BACKEND", "sim") == "sim"
+    default_basis = not env.get("HRC_MOTION_SLU_ARTEFACT") and not env.get("HRC_MOTION_SLU_MODEL")
+    if simulated and default_basis and "HRC_MOTION_SLU_TAU" not in env:
+        return dict(env, HRC_MOTION_SLU_TAU=str(ROOT / SIM_CHAIN_TAU))
+    return env
 _PR_SET_PDEATHSIG = 1
 
 
@@ -137,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     if ns.render:
         (ROOT / ns.render).parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONUNBUFFERED="1")
+    env = simulated_chain_env(env)
     extra = {n: getattr(ns, f"{n}_args").split() for n in PIPELINE}
     children = build_children(ns.endpoint, not ns.no_router, ns.render or None, ns.duration, extra, ns.render_nice)
 

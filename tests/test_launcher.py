@@ -17,3 +17,26 @@ def test_a_niced_child_process_runs_at_the_added_niceness(tmp_path) -> None:
     child.start(dict(os.environ), tmp_path)
     assert child.proc is not None and child.proc.wait(timeout=30) == 0
     assert int((tmp_path / "probe.log").read_text().split()[-1]) == min(os.nice(0) + 4, 19)
+
+
+def test_simulated_pipeline_gets_the_chain_calibrated_tau() -> None:
+    """Sim camera + sim 2D detector (the default): tau_mot from the chain calibration; real sensors,
+    another SLU network/basis or an explicit tau: left alone."""
+    from services.launcher import ROOT, SIM_CHAIN_TAU, simulated_chain_env
+
+    assert simulated_chain_env({})["HRC_MOTION_SLU_TAU"] == str(ROOT / SIM_CHAIN_TAU)
+    assert simulated_chain_env({"HRC_CAMERA_BACKEND": "sim", "HRC_POSE2D_BACKEND": "sim"})["HRC_MOTION_SLU_TAU"]
+    for env in ({"HRC_CAMERA_BACKEND": "devices"}, {"HRC_POSE2D_BACKEND": "yolo"},
+                {"HRC_MOTION_SLU_ARTEFACT": "models/slu_sentinel.pt"}, {"HRC_MOTION_SLU_MODEL": "x.pt"}):
+        assert "HRC_MOTION_SLU_TAU" not in simulated_chain_env(env), env
+    assert simulated_chain_env({"HRC_MOTION_SLU_TAU": "mine.json"})["HRC_MOTION_SLU_TAU"] == "mine.json"
+
+
+def test_the_chain_tau_artefact_belongs_to_the_shipped_basis() -> None:
+    """A rebuilt SLU basis without a recalibrated chain tau is refused at start (scorer_id check)."""
+    from services.launcher import ROOT, SIM_CHAIN_TAU
+    from services.motion.slu_motion import build_slu_scorer
+
+    scorer = build_slu_scorer(tau_path=ROOT / SIM_CHAIN_TAU)
+    assert scorer.tau is not None and "simulated 2D stage" in scorer.tau.calibration
+    assert scorer.tau.tau > build_slu_scorer().tau.tau  # type: ignore[union-attr]  # noisier chain, larger tau

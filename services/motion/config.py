@@ -73,6 +73,10 @@ class MotionSettings(BaseSettings):
                                  "empty: none, every input counts as in distribution")
     slu_artefact: str = Field("", description="SLU_mot basis artefact (empty: models/slu_mot.pt); its calibrated "
                                               "tau is the sibling <stem>_tau.json")
+    slu_tau: str = Field("", description="tau_mot artefact (empty: the basis's sibling <stem>_tau.json, calibrated on "
+                                         "the training's simulated inputs); the launcher sets "
+                                         "models/slu_mot_tau_simchain.json for the simulated pipeline "
+                                         "(services/motion/chain_calibration.py)")
     slu_model: str = Field("", description="network SLU_mot linearises (empty: model_path, the predictor itself, "
                                            "as the paper); models/motion_sentinel_j13.pt with slu_artefact "
                                            "models/slu_sentinel.pt: the GT-trained twin, which reacts more to "

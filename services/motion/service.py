@@ -264,6 +264,8 @@ class MotionService:
         track.last_stamp = stamp
         self.counters.inc("ticks")
         self.counters.inc("ticks.accepted" if res.accepted else "ticks.shifted" if res.predicted else "ticks.filling")
+        if res.predicted and res.motion_ood:
+            self.counters.inc("ticks.motion_ood")  # SLU_mot above tau_mot (its live false-alarm rate, if ID)
         if not publish:
             return res
         iso = self.iso.sets(stamp, track.anchor, NUM_JOINTS)

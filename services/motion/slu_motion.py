@@ -9,7 +9,8 @@ the training's simulated triangulation (``simulate_estimated_inputs``), i.e. wha
 
 Online: ``build_slu_scorer(model_path, artefact_path)(H poses, H covs) -> float``; the motion service
 loads it with ``--slu services.motion.slu_motion:slu_from_settings`` and takes tau_mot from the
-scorer's ``tau`` (the calibrated ``<stem>_tau.json``) unless ``--tau-mot`` is given.
+scorer's ``tau`` (the calibrated ``<stem>_tau.json``, or ``--slu-tau``) unless ``--tau-mot`` is given.
+The launcher gives the simulated pipeline the tau calibrated on that chain (chain_calibration.py).
 
 Which network: by default f_mot itself (the paper). Optionally a *sentinel*: a twin of f_mot trained on
 GT inputs only (``python -m services.motion.training --profile sentinel --stage 1``), which never
@@ -151,7 +152,11 @@ def build_slu_scorer(model_path: str | os.PathLike[str] | None = None,
     if want and want != sha256_file(mp):
         raise ValueError(f"SLU basis {ap} was built for another motion model than {mp}; rebuild it")
     tp = Path(tau_path) if tau_path else ap.with_name(ap.stem + "_tau.json")
+    if tau_path and not tp.is_file():
+        raise FileNotFoundError(f"tau_mot artefact {tp} does not exist")
     tau = OodThreshold.load(tp) if tp.is_file() else None
+    if tau is not None and tau.scorer_id != f"{ap.name}:{sha256_file(ap)[:16]}":
+        raise ValueError(f"tau_mot artefact {tp} was calibrated for scorer {tau.scorer_id}, not {ap.name}; recalibrate it")
     return MotionSluScorer(load_model(mp), basis, tau)
 
 
@@ -161,12 +166,13 @@ def slu_from_settings(settings: Any) -> MotionSluScorer:
     from ``scorer.tau`` unless --tau-mot is given."""
     artefact = getattr(settings, "slu_artefact", "") or os.environ.get("HRC_MOTION_SLU_ARTEFACT") or None
     network = getattr(settings, "slu_model", "") or getattr(settings, "model_path", "") or None
-    scorer = build_slu_scorer(network, artefact)
+    scorer = build_slu_scorer(network, artefact, getattr(settings, "slu_tau", "") or None)
     log.info("SLU_mot linearises %s (%s)", network or DEFAULT_MODEL_PATH,
              "the predictor" if not getattr(settings, "slu_model", "") else "a separate network, not the predictor")
     given = getattr(settings, "tau_mot", None)
     if scorer.tau is None:
-        log.warning("SLU_mot: no calibrated tau artefact next to %s", artefact or DEFAULT_BASIS_PATH)
+        log.warning("SLU_mot: no calibrated tau artefact %s", getattr(settings, "slu_tau", "")
+                    or f"next to {artefact or DEFAULT_BASIS_PATH}")
     elif given is not None and given != scorer.tau.tau:
         log.warning("SLU_mot: --tau-mot=%s overrides the calibrated tau=%.6g (%s)", given, scorer.tau.tau,
                     scorer.tau.calibration)

@@ -69,3 +69,31 @@ def test_window_misses_flags_a_window_when_any_joint_step_leaves_its_sphere() ->
     future[1, 9, 4] = [0.0, 0.0, 0.11]  # radius 2 x 5 cm = 10 cm: 11 cm away is outside
     future[2, 0, 0] = [0.0, 0.09, 0.0]  # 9 cm: inside
     np.testing.assert_array_equal(window_misses(_LastFramePredictor(), art, x, future), [False, True, False])
+
+
+def test_through_chain_renders_windows_as_the_live_service_gets_them() -> None:
+    """The simulated camera + 2D detector + triangulation: same frames out (placed at the cell's replay
+    spot), with the detector's noise and covariances; a shuffled window keeps its frames, in another order."""
+    from bench.bench_ood import through_chain
+    from services.motion.chain_calibration import SimulatedChain
+
+    t = np.linspace(0.0, 2.0, 50)[:, None, None]
+    base = np.array([[0.0, 0.0, 1.6], [0.1, 0.0, 1.4], [-0.1, 0.0, 1.4], [0.2, 0.0, 1.2], [-0.2, 0.0, 1.2],
+                     [0.25, 0.0, 1.0], [-0.25, 0.0, 1.0], [0.1, 0.0, 0.95], [-0.1, 0.0, 0.95], [0.1, 0.0, 0.5],
+                     [-0.1, 0.0, 0.5], [0.1, 0.0, 0.05], [-0.1, 0.0, 0.05]])
+    walk = base[None] + np.array([0.4, 0.0, 0.0]) * t  # 13 joints walking along x at 0.4 m/s
+    obs = np.stack([walk, walk + np.array([0.0, 0.3, 0.0])])
+    chain = SimulatedChain("detector", seed=0)
+    chain.pose2d = chain.pose2d.model_copy(update={"ood_rate": 0.0})
+    from services.pose2d.simulated_detector import SimulatedDetector
+    chain.detector = SimulatedDetector(chain.pose2d, chain.calib)
+    poses, covs, valid = through_chain(chain, obs, np.random.default_rng(0), False, 0)
+    assert poses.shape == (2, 50, 13, 3) and covs.shape == (2, 50, 13, 3, 3) and bool(valid.all())
+    placed = obs - obs[:, -1:, [7, 8], :].mean(axis=2, keepdims=True) * np.array([1.0, 1.0, 0.0]) + np.array([2.0, 0, 0])
+    err = np.linalg.norm(poses.numpy() - placed, axis=-1)
+    assert 0.005 < float(np.median(err)) < 0.3  # noisy, but the same person in the same place
+    shuf, _, _ = through_chain(chain, obs, np.random.default_rng(0), True, 100)
+    w = obs[0][np.random.default_rng(0).permutation(50)]  # the first window's frames in the drawn order
+    placed_shuf = w - np.r_[w[-1, [7, 8], :2].mean(axis=0), 0.0] + np.array([2.0, 0.0, 0.0])
+    assert float(np.median(np.linalg.norm(shuf.numpy()[0] - placed_shuf, axis=-1))) < 0.3
+    assert float(np.median(np.linalg.norm(shuf.numpy()[0] - poses.numpy()[0], axis=-1))) > 0.1  # reordered

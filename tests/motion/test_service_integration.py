@@ -295,3 +295,48 @@ def test_conformal_mode_in_process(router_endpoint, client_factory, tmp_path):
     # a shifted slot k holds the prediction made one tick ago for horizon k + 1: it keeps alpha[k + 1]
     assert np.allclose(o.radii[1:-1], alpha[1:] * np.sqrt(np.linalg.eigvalsh(p.covs[:-1])[..., -1]))
     assert np.allclose(o.radii[-1], o.radii[0] + 10 / RATE * o.v_max)  # ISO step K from the anchor
+
+
+def alternating_slu(settings):
+    """A stand-in SLU_mot scorer (factory for ``--slu``): every second window scores above tau_mot = 1."""
+    calls = iter(range(10**9))
+    return lambda poses, covs: 2.0 * (next(calls) % 2)
+
+
+def test_motion_ood_ticks_are_counted(router_endpoint, client_factory):
+    """``ticks.motion_ood`` counts the ticks whose SLU_mot score exceeded tau_mot (the live false-alarm
+    rate on in-distribution input), and agrees with the motion_ood flags on the wire."""
+    import logging
+
+    from services.motion.config import MotionSettings
+    from services.motion.service import MotionService
+    from shared.service import ServiceContext
+    from shared.zenoh_session import ZenohConfig
+
+    settings = MotionSettings(k_in=10, predictor="constant_velocity", mode="iso13855",
+                              slu=f"{__name__}:alternating_slu", tau_mot=1.0, humans=["*"])
+    ctx = ServiceContext("motion", "test", settings, ZenohConfig(connect=[router_endpoint]), client_factory(),
+                         logging.getLogger("motion.test"), threading.Event())
+    sess = client_factory()
+    pred: dict[int, MotionPrediction] = {}
+    sub = sess.declare_subscriber(keys.prediction(HUMAN), lambda s: pred.setdefault(
+        (m := decode(MotionPrediction, s.payload.to_bytes())).seq, m))
+    service = MotionService(ctx)
+    thread = threading.Thread(target=service.run, daemon=True)
+    thread.start()
+    pub = sess.declare_publisher(keys.pose3d(HUMAN))
+    time.sleep(0.5)
+    try:
+        for seq in range(30):
+            pub.put(encode(valid_pose(seq, time.time())))
+            time.sleep(1 / RATE)
+        time.sleep(0.1)
+    finally:
+        ctx.stop.set()
+        thread.join(5)
+        sub.undeclare()
+    counted = service.counters.get("ticks.motion_ood")
+    flagged = sum(m.motion_ood for m in pred.values())
+    predicted = service.counters.get("ticks.accepted") + service.counters.get("ticks.shifted")
+    assert flagged >= 8 and flagged <= counted <= predicted
+    assert abs(counted - predicted / 2) <= 1  # every second scored window

@@ -296,7 +296,8 @@ def test_service_slu_model_picks_the_linearised_network(tmp_path) -> None:  # ty
     basis = build_basis(rm, [rm.prepare(*_windows(20, 5))], k=5, s=600, seed=0, progress=False,
                         extra={"motion_model_sha256": sha256_file(paths["sentinel"])})
     basis.save(tmp_path / "slu_sentinel.pt")
-    thr = calibrate_threshold(np.linspace(0.0, 1.0, 40), 0.05, scorer_id="t", calibration="t")
+    basis_id = f"slu_sentinel.pt:{sha256_file(tmp_path / 'slu_sentinel.pt')[:16]}"
+    thr = calibrate_threshold(np.linspace(0.0, 1.0, 40), 0.05, scorer_id=basis_id, calibration="t")
     thr.save(tmp_path / "slu_sentinel_tau.json")
     spec = "services.motion.slu_motion:slu_from_settings"
     scorer = slu_from_settings(MotionSettings(slu=spec, model_path=str(paths["predictor"]),
@@ -311,3 +312,13 @@ def test_service_slu_model_picks_the_linearised_network(tmp_path) -> None:  # ty
     with pytest.raises(ValueError, match="another motion model"):
         slu_from_settings(MotionSettings(slu=spec, model_path=str(paths["predictor"]),
                                          slu_artefact=str(tmp_path / "slu_sentinel.pt")))
+    # --slu-tau: another tau artefact for the same basis is taken; one made for another basis is refused
+    chain = thr.model_copy(update={"tau": 7.5, "calibration": "another input chain"})
+    chain.save(tmp_path / "chain_tau.json")
+    sentinel_settings = {"slu": spec, "slu_model": str(paths["sentinel"]), "slu_artefact": str(tmp_path / "slu_sentinel.pt")}
+    assert slu_from_settings(MotionSettings(**sentinel_settings, slu_tau=str(tmp_path / "chain_tau.json"))).tau == chain
+    chain.model_copy(update={"scorer_id": "slu_mot.pt:0123456789abcdef"}).save(tmp_path / "other_tau.json")
+    with pytest.raises(ValueError, match="calibrated for scorer"):
+        slu_from_settings(MotionSettings(**sentinel_settings, slu_tau=str(tmp_path / "other_tau.json")))
+    with pytest.raises(FileNotFoundError):
+        slu_from_settings(MotionSettings(**sentinel_settings, slu_tau=str(tmp_path / "missing.json")))
