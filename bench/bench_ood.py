@@ -181,19 +181,23 @@ def window_misses(wp: Callable[..., tuple[torch.Tensor, torch.Tensor]], art: Cal
 
 
 def through_chain(chain: SimulatedChain, obs: np.ndarray, rng: np.random.Generator, shuffle: bool,
-                  id_offset: int) -> Inputs:
+                  id_offset: int) -> tuple[Inputs, np.ndarray, np.ndarray]:
     """GT windows [B, K, J, 3] (optionally time-shuffled) -> the all-valid windows as the live motion service
-    gets them from the simulated chain (placed at the cell's replay spot, x = 2 m)."""
-    poses, covs = [], []
+    gets them from the simulated chain, placed at the cell's replay spot (last hip centre at x = 2 m):
+    (inputs, indices of the kept windows, their placement offsets [n, 3] m, to place a future alike)."""
+    poses, covs, kept, offsets = [], [], [], []
     for i, w in enumerate(obs):
         w = w[rng.permutation(w.shape[0])] if shuffle else w
-        placed = w + np.array([2.0, 0.0, 0.0]) - np.r_[w[-1, [7, 8], :2].mean(axis=0), 0.0]  # last hip centre
-        msgs = [decode(Pose3D, m) for m in chain.pose_stream(placed, id_offset + i, i * 100)]
+        offset = np.array([2.0, 0.0, 0.0]) - np.r_[w[-1, [7, 8], :2].mean(axis=0), 0.0]
+        msgs = [decode(Pose3D, m) for m in chain.pose_stream(w + offset, id_offset + i, i * 100)]
         if all(pose_is_valid(m, 1.0) for m in msgs):
             poses.append(np.stack([m.joints for m in msgs]))  # type: ignore[misc]
             covs.append(np.stack([m.covs for m in msgs]))  # type: ignore[misc]
+            kept.append(i)
+            offsets.append(offset)
     p = torch.as_tensor(np.stack(poses), dtype=torch.float32)
-    return p, torch.as_tensor(np.stack(covs), dtype=torch.float32), torch.ones(p.shape[:2])
+    return ((p, torch.as_tensor(np.stack(covs), dtype=torch.float32), torch.ones(p.shape[:2])),
+            np.asarray(kept), np.stack(offsets))
 
 
 def ensure_artefacts(model_path: Path, basis_path: Path, rebuild: bool) -> None:
@@ -363,9 +367,15 @@ def main() -> None:
     chain = SimulatedChain("detector", seed=3)
     chain_obs = sample_windows(TEST_SUBJECTS, min(args.n_test, 600), 11, k_in)
     crng = np.random.default_rng(5)
-    chain_sets = {name: through_chain(chain, chain_obs, crng, name == "shuffled", 1000 * j)
+    chain_sets = {name: through_chain(chain, chain_obs, crng, name == "shuffled", 1000 * j)[0]
                   for j, name in enumerate(("id", "shuffled"))}
     chain_scores = {name: np.asarray(sketched.score(*x), dtype=np.float64) for name, x in chain_sets.items()}
+    chain_cov: dict[str, np.ndarray] = {}  # do the service's sets hold on ID windows through the chain?
+    if art is not None:
+        chain_long = sample_windows(TEST_SUBJECTS, min(args.n_test, 600), 13, k_in + core.cfg.k_pred)
+        x_c, kept, offs = through_chain(chain, np.ascontiguousarray(chain_long[:, :k_in]), crng, False, 3000)
+        chain_cov = {"miss": window_misses(wp, art, x_c, chain_long[kept, k_in:] + offs[:, None, None]),
+                     "score": np.asarray(sketched.score(*x_c), dtype=np.float64)}
 
     # ---------------------------------------------------------------- latency (one window, one thread)
     # in a fresh process that holds only the detectors, as the motion service does: timed in this
@@ -430,6 +440,13 @@ def main() -> None:
         "false_alarm_rate_tau_training_inputs": float((ci > tau_art.tau).mean()) if tau_art else None,
         "tpr_shuffled_tau_training_inputs": float((cs > tau_art.tau).mean()) if tau_art else None,
     }
+    if chain_cov:
+        miss, sc_ = chain_cov["miss"], chain_cov["score"]
+        res["simulated_chain"].update({  # type: ignore[union-attr]
+            "n_coverage_windows": int(miss.size), "set_window_miss_rate_all": float(miss.mean()),
+            "set_window_miss_rate_passed_tau_chain": float(miss[sc_ <= tau_chain.tau].mean()) if tau_chain else None,
+            "set_window_miss_rate_passed_tau_training_inputs": float(miss[sc_ <= tau_art.tau].mean()) if tau_art else None,
+            "coverage": f"ID S5 windows with their real future through the chain; {cov_label}"})
     res["shuffled_speed_quintile_edges_m_s"] = [round(float(x), 4) for x in speed_edges]
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
     res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
@@ -505,6 +522,11 @@ def main() -> None:
               f"{sc['false_alarm_rate_tau_chain']:.3f}, shuffled caught {sc['tpr_shuffled_tau_chain']:.3f}; training-input tau "  # type: ignore[index]
               f"{sc['tau_training_inputs']:.4g}: false alarms {sc['false_alarm_rate_tau_training_inputs']:.3f}, caught "  # type: ignore[index]
               f"{sc['tpr_shuffled_tau_training_inputs']:.3f}")  # type: ignore[index]
+        if "n_coverage_windows" in sc:  # type: ignore[operator]
+            print(f"  occupancy window miss rate on {sc['n_coverage_windows']} ID windows through the chain: all "  # type: ignore[index]
+                  f"{sc['set_window_miss_rate_all']:.4f}, passed at the chain tau "  # type: ignore[index]
+                  f"{sc['set_window_miss_rate_passed_tau_chain']:.4f}, at the training-input tau "  # type: ignore[index]
+                  f"{sc['set_window_miss_rate_passed_tau_training_inputs']:.4f}")  # type: ignore[index]
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
     print(f"wrote {args.out} and {plot_path}")
 

@@ -87,12 +87,14 @@ def test_through_chain_renders_windows_as_the_live_service_gets_them() -> None:
     chain.pose2d = chain.pose2d.model_copy(update={"ood_rate": 0.0})
     from services.pose2d.simulated_detector import SimulatedDetector
     chain.detector = SimulatedDetector(chain.pose2d, chain.calib)
-    poses, covs, valid = through_chain(chain, obs, np.random.default_rng(0), False, 0)
+    (poses, covs, valid), kept, offsets = through_chain(chain, obs, np.random.default_rng(0), False, 0)
+    assert kept.tolist() == [0, 1] and offsets.shape == (2, 3)
     assert poses.shape == (2, 50, 13, 3) and covs.shape == (2, 50, 13, 3, 3) and bool(valid.all())
-    placed = obs - obs[:, -1:, [7, 8], :].mean(axis=2, keepdims=True) * np.array([1.0, 1.0, 0.0]) + np.array([2.0, 0, 0])
+    placed = obs + offsets[:, None, None]
+    np.testing.assert_allclose(placed[:, -1, [7, 8], :2].mean(axis=1), [[2.0, 0.0], [2.0, 0.0]], atol=1e-12)
     err = np.linalg.norm(poses.numpy() - placed, axis=-1)
     assert 0.005 < float(np.median(err)) < 0.3  # noisy, but the same person in the same place
-    shuf, _, _ = through_chain(chain, obs, np.random.default_rng(0), True, 100)
+    (shuf, _, _), _, _ = through_chain(chain, obs, np.random.default_rng(0), True, 100)
     w = obs[0][np.random.default_rng(0).permutation(50)]  # the first window's frames in the drawn order
     placed_shuf = w - np.r_[w[-1, [7, 8], :2].mean(axis=0), 0.0] + np.array([2.0, 0.0, 0.0])
     assert float(np.median(np.linalg.norm(shuf.numpy()[0] - placed_shuf, axis=-1))) < 0.3
