@@ -42,6 +42,8 @@ def simulated_chain_env(env: dict[str, str]) -> dict[str, str]:
     if simulated and default_basis and "HRC_MOTION_SLU_TAU" not in env:
         return dict(env, HRC_MOTION_SLU_TAU=str(ROOT / SIM_CHAIN_TAU))
     return env
+
+
 _PR_SET_PDEATHSIG = 1
 
 
