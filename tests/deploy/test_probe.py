@@ -52,7 +52,9 @@ def test_first_stop_matches_brute_force(cmds: list[dict], after: float) -> None:
 
 def _oracle_moving(cmds: list[dict], after: float, need: int, end: float) -> float | None:
     grid = after + GRID * np.arange(int((end - after) / GRID) + 1)
-    moving = np.array([_state_at(cmds, g + 1e-9) != "STOP" and g >= cmds[0]["t"] for g in grid])
+    # sampled at g + 1e-9 throughout (also the start check): a 1 ms span starting on a grid point that
+    # float rounding puts 1e-18 s early must still be seen
+    moving = np.array([_state_at(cmds, g + 1e-9) != "STOP" and g + 1e-9 >= cmds[0]["t"] for g in grid])
     for i in range(len(grid)):
         if moving[i] and i + max(need, 1) <= len(grid) and moving[i:i + max(need, 1)].all():
             return float(grid[i])
@@ -61,6 +63,7 @@ def _oracle_moving(cmds: list[dict], after: float, need: int, end: float) -> flo
 
 @settings(max_examples=150, deadline=None)
 @given(commands, st.floats(0.0, 0.5), st.floats(0.0, 0.1))
+@example(_build([(0.03515625, "CONTINUE", 0.0011612860908653546)]), 0.005, 0.0)  # 1 ms span on a rounded grid point
 def test_first_moving_matches_brute_force(cmds: list[dict], after: float, hold: float) -> None:
     end = cmds[-1]["t"] + 0.1
     got = first_moving(timeline(cmds, end), after, hold)
