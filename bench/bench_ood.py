@@ -37,8 +37,12 @@ import numpy as np
 import torch
 from scipy.stats import rankdata
 
-from services.motion.chain_calibration import DEFAULT_CHAIN_TAU_PATH, SimulatedChain
-from services.motion.config import DEFAULT_CALIBRATION
+from services.motion.chain_calibration import (
+    DEFAULT_CHAIN_TAU_PATH,
+    SimulatedChain,
+    decoded_poses,
+)
+from services.motion.config import DEFAULT_CALIBRATION, MotionSettings
 from services.motion.conformal import (
     CalibrationArtefact,
     CalibrationError,
@@ -49,7 +53,6 @@ from services.motion.conformal import (
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
 from services.motion.model import WorldPredictor
 from services.motion.ood_threshold import OodThreshold, conformal_quantile
-from services.motion.service import pose_is_valid
 from services.motion.slu import (
     SluBasis,
     SluScorer,
@@ -74,8 +77,6 @@ from services.motion.slu_motion import (
     heldout_training_windows,
     sample_windows,
 )
-from shared.codec import decode
-from shared.messages import Pose3D
 
 RESULTS = Path(__file__).resolve().parent / "results" / "ood.json"
 CACHE = Path(__file__).resolve().parents[1] / "runs" / "slu"
@@ -186,13 +187,14 @@ def through_chain(chain: SimulatedChain, obs: np.ndarray, rng: np.random.Generat
     gets them from the simulated chain, placed at the cell's replay spot (last hip centre at x = 2 m):
     (inputs, indices of the kept windows, their placement offsets [n, 3] m, to place a future alike)."""
     poses, covs, kept, offsets = [], [], [], []
+    max_var = MotionSettings().max_joint_var_m2  # the motion service's validity bound
     for i, w in enumerate(obs):
         w = w[rng.permutation(w.shape[0])] if shuffle else w
         offset = np.array([2.0, 0.0, 0.0]) - np.r_[w[-1, [7, 8], :2].mean(axis=0), 0.0]
-        msgs = [decode(Pose3D, m) for m in chain.pose_stream(w + offset, id_offset + i, i * 100)]
-        if all(pose_is_valid(m, 1.0) for m in msgs):
-            poses.append(np.stack([m.joints for m in msgs]))  # type: ignore[misc]
-            covs.append(np.stack([m.covs for m in msgs]))  # type: ignore[misc]
+        joints, cov, ok = decoded_poses(chain.pose_stream(w + offset, id_offset + i, i * 100), max_var)
+        if ok.all():
+            poses.append(joints)
+            covs.append(cov)
             kept.append(i)
             offsets.append(offset)
     p = torch.as_tensor(np.stack(poses), dtype=torch.float32)
@@ -429,7 +431,7 @@ def main() -> None:
                                            "calibration": cov_label}
     tau_chain = OodThreshold.load(DEFAULT_CHAIN_TAU_PATH) if DEFAULT_CHAIN_TAU_PATH.is_file() else None
     ci, cs = chain_scores["id"], chain_scores["shuffled"]
-    res["simulated_chain"] = {
+    chain_res: dict[str, object] = {
         "what": "SLU_mot on S5 windows rendered by the simulated camera + 2D detector (default noise) + triangulation, "
                 "all-valid windows only; the live motion service's inputs under make run",
         "n_id": int(ci.size), "n_shuffled": int(cs.size), "auroc_shuffled": auroc(ci, cs),
@@ -442,11 +444,12 @@ def main() -> None:
     }
     if chain_cov:
         miss, sc_ = chain_cov["miss"], chain_cov["score"]
-        res["simulated_chain"].update({  # type: ignore[union-attr]
+        chain_res.update({
             "n_coverage_windows": int(miss.size), "set_window_miss_rate_all": float(miss.mean()),
             "set_window_miss_rate_passed_tau_chain": float(miss[sc_ <= tau_chain.tau].mean()) if tau_chain else None,
             "set_window_miss_rate_passed_tau_training_inputs": float(miss[sc_ <= tau_art.tau].mean()) if tau_art else None,
             "coverage": f"ID S5 windows with their real future through the chain; {cov_label}"})
+    res["simulated_chain"] = chain_res
     res["shuffled_speed_quintile_edges_m_s"] = [round(float(x), 4) for x in speed_edges]
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
     res["slu_mot"]["latency_ms_p50_sketch_path"] = lat["slu_mot_sketch_path"]["p50"]  # type: ignore[index]
@@ -515,18 +518,18 @@ def main() -> None:
             print(f"  on the windows {det} passes: " + ", ".join(
                 f"{n} {v:.3f}" if (v := res[det].get(f"set_window_miss_rate_passed_{n.split('_')[0]}")) is not None  # type: ignore[attr-defined]
                 else f"{n} -" for n in cov_miss))
-    sc = res["simulated_chain"]
-    if sc["tau_chain"] is not None:  # type: ignore[index]
-        print(f"through the simulated chain (live inputs; {sc['n_id']} ID / {sc['n_shuffled']} shuffled windows): "  # type: ignore[index]
-              f"SLU_mot AUROC shuffled {sc['auroc_shuffled']:.3f}; chain tau {sc['tau_chain']:.4g}: false alarms "  # type: ignore[index]
-              f"{sc['false_alarm_rate_tau_chain']:.3f}, shuffled caught {sc['tpr_shuffled_tau_chain']:.3f}; training-input tau "  # type: ignore[index]
-              f"{sc['tau_training_inputs']:.4g}: false alarms {sc['false_alarm_rate_tau_training_inputs']:.3f}, caught "  # type: ignore[index]
-              f"{sc['tpr_shuffled_tau_training_inputs']:.3f}")  # type: ignore[index]
-        if "n_coverage_windows" in sc:  # type: ignore[operator]
-            print(f"  occupancy window miss rate on {sc['n_coverage_windows']} ID windows through the chain: all "  # type: ignore[index]
-                  f"{sc['set_window_miss_rate_all']:.4f}, passed at the chain tau "  # type: ignore[index]
-                  f"{sc['set_window_miss_rate_passed_tau_chain']:.4f}, at the training-input tau "  # type: ignore[index]
-                  f"{sc['set_window_miss_rate_passed_tau_training_inputs']:.4f}")  # type: ignore[index]
+    sc = chain_res
+    if sc["tau_chain"] is not None:
+        print(f"through the simulated chain (live inputs; {sc['n_id']} ID / {sc['n_shuffled']} shuffled windows): "
+              f"SLU_mot AUROC shuffled {sc['auroc_shuffled']:.3f}; chain tau {sc['tau_chain']:.4g}: false alarms "
+              f"{sc['false_alarm_rate_tau_chain']:.3f}, shuffled caught {sc['tpr_shuffled_tau_chain']:.3f}; training-input tau "
+              f"{sc['tau_training_inputs']:.4g}: false alarms {sc['false_alarm_rate_tau_training_inputs']:.3f}, caught "
+              f"{sc['tpr_shuffled_tau_training_inputs']:.3f}")
+        if "n_coverage_windows" in sc:
+            print(f"  occupancy window miss rate on {sc['n_coverage_windows']} ID windows through the chain: all "
+                  f"{sc['set_window_miss_rate_all']:.4f}, passed at the chain tau "
+                  f"{sc['set_window_miss_rate_passed_tau_chain']:.4f}, at the training-input tau "
+                  f"{sc['set_window_miss_rate_passed_tau_training_inputs']:.4f}")
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
     print(f"wrote {args.out} and {plot_path}")
 

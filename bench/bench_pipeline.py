@@ -47,7 +47,12 @@ from services.motion.learned_predictor import (
 from services.motion.occupancy_builder import occupancy_message
 from services.motion.pipeline import Algorithm1
 from services.motion.service import pose_is_valid
-from services.motion.slu_motion import DEFAULT_BASIS_PATH, EPS_OOD, build_slu_scorer
+from services.motion.slu_motion import (
+    DEFAULT_BASIS_PATH,
+    EPS_OOD,
+    basis_id,
+    build_slu_scorer,
+)
 from shared.codec import decode, encode
 from shared.joints import NUM_JOINTS
 from shared.messages import MotionPrediction, Pose3D
@@ -140,7 +145,7 @@ def main() -> None:
     chain = SimulatedChain(args.noise, args.seed)
     p2 = chain.pose2d
     cal_seqs, _, cal_used, _ = chain.streams("S11", 100, args.frames_per_seq)
-    thr = chain_tau(cal_seqs, slu, settings.max_joint_var_m2, stride=5)
+    thr = chain_tau(cal_seqs, slu, settings.max_joint_var_m2, stride=5, scorer_id=basis_id(args.basis))
     tau = thr.tau
     seqs, total, used, n_seq = chain.streams("S5", 0, args.frames_per_seq)
     t_stream = time.perf_counter() - t_start

@@ -28,6 +28,7 @@ import torch
 
 from services.camera.rig import calibration, sim_rig
 from services.camera.simulation.replay import ReplayMotion
+from services.motion.config import MotionSettings
 from services.motion.learned_predictor import MODELS_DIR
 from services.motion.ood_threshold import OodThreshold, calibrate_threshold
 from services.motion.service import pose_is_valid
@@ -35,6 +36,7 @@ from services.motion.slu_motion import (
     DEFAULT_BASIS_PATH,
     EPS_OOD,
     MotionSluScorer,
+    basis_id,
     build_slu_scorer,
 )
 from services.motion.training.estimated_inputs import FOCAL_PX as TRAIN_FOCAL_PX
@@ -46,6 +48,7 @@ from services.pose2d.simulated_detector import KAPPA, SimulatedDetector, person_
 from services.pose2d.stereo_pose import StereoPoseEstimator
 from shared.artefacts import update_manifest
 from shared.codec import decode, encode
+from shared.joints import NUM_JOINTS
 from shared.messages import Pose3D, SimTruth
 from shared.metrics import Counters
 
@@ -116,23 +119,34 @@ class SimulatedChain:
         return out, total, used, len(objs)
 
 
-def chain_tau(seqs: Stream, slu: MotionSluScorer, max_joint_var_m2: float, stride: int) -> OodThreshold:
+def decoded_poses(msgs: list[bytes], max_joint_var_m2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Encoded Pose3D messages -> (joints [T, J, 3], covs [T, J, 3, 3], valid [T]) with the motion service's
+    validity rule; an invalid pose's joints and covariances are NaN."""
+    dec = [decode(Pose3D, m) for m in msgs]
+    ok = np.array([pose_is_valid(m, max_joint_var_m2) for m in dec])
+    nan_j, nan_c = np.full((NUM_JOINTS, 3), np.nan), np.full((NUM_JOINTS, 3, 3), np.nan)
+    joints = np.stack([m.joints if v else nan_j for m, v in zip(dec, ok, strict=True)])
+    covs = np.stack([m.covs if v else nan_c for m, v in zip(dec, ok, strict=True)])
+    return joints, covs, ok
+
+
+def chain_tau(seqs: Stream, slu: MotionSluScorer, max_joint_var_m2: float, stride: int,
+              scorer_id: str) -> OodThreshold:
     """tau_mot as the conformal (1 - eps_OOD) quantile of SLU_mot on held-out windows through the chain
     (every ``stride``-th window whose K_I poses are all valid): the ID set the live motion service is
-    exchangeable with."""
+    exchangeable with. ``scorer_id``: the basis it is valid for (``slu_motion.basis_id``)."""
     k_in = slu.core.cfg.k_in
     poses, covs = [], []
     for _, msgs in seqs:
-        dec = [decode(Pose3D, m) for m in msgs]
-        ok = np.array([pose_is_valid(m, max_joint_var_m2) for m in dec])
-        for end in range(k_in, len(dec) + 1, stride):
+        joints, cov, ok = decoded_poses(msgs, max_joint_var_m2)
+        for end in range(k_in, len(msgs) + 1, stride):
             if ok[end - k_in:end].all():
-                poses.append(np.stack([m.joints for m in dec[end - k_in:end]]))
-                covs.append(np.stack([m.covs for m in dec[end - k_in:end]]))
+                poses.append(joints[end - k_in:end])
+                covs.append(cov[end - k_in:end])
     p = torch.as_tensor(np.stack(poses), dtype=torch.float32)
     c = torch.as_tensor(np.stack(covs), dtype=torch.float32)
     scores = slu.scorer.score(p, c, torch.ones(p.shape[:2]))
-    return calibrate_threshold(scores, EPS_OOD, scorer_id=slu.tau.scorer_id if slu.tau else "slu_mot",
+    return calibrate_threshold(scores, EPS_OOD, scorer_id=scorer_id,
                                calibration=f"S11 through the simulated 2D stage + triangulation, {len(scores)} "
                                            f"all-valid windows (stride {stride})")
 
@@ -150,12 +164,10 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(int(os.environ.get("HRC_TORCH_THREADS", "1")))
-    from services.motion.config import MotionSettings
-
     slu = build_slu_scorer(args.model, args.basis)
     chain = SimulatedChain(args.noise, args.seed)
     seqs, _, used, n_seq = chain.streams("S11", 100, args.frames_per_seq)
-    thr = chain_tau(seqs, slu, MotionSettings().max_joint_var_m2, args.stride)
+    thr = chain_tau(seqs, slu, MotionSettings().max_joint_var_m2, args.stride, basis_id(args.basis))
     thr = thr.model_copy(update={"calibration": f"{thr.calibration}; noise={args.noise}, {n_seq} sequences, "
                                                 f"{used} frames, pose2d seed {args.seed}"})
     thr.save(args.out)

@@ -85,6 +85,11 @@ def batches_of(model: MotionReducedModel, inputs: tuple[torch.Tensor, ...], size
     return [model.prepare(*(x[lo:lo + size] for x in inputs)) for lo in range(0, n, size)]
 
 
+def basis_id(basis_path: Path) -> str:
+    """The id a tau artefact records for the SLU basis it was calibrated with (name + sha256 prefix)."""
+    return f"{basis_path.name}:{sha256_file(basis_path)[:16]}"
+
+
 # --------------------------------------------------------------------------- offline build
 def build(model_path: Path, out: Path, n: int, k: int, s: int | None, seed: int,
           data_dir: str | None = None, progress: bool = True) -> SluBasis:
@@ -111,7 +116,7 @@ def calibrate(model_path: Path, basis_path: Path, out: Path, n: int, seed: int,
     scorer = build_slu_scorer(model_path, basis_path)
     obs = sample_windows(CAL_SUBJECTS, n, seed + 7, scorer.core.cfg.k_in, data_dir)
     scores = scorer.scorer.score(*estimated_inputs(obs, seed + 7))
-    thr = calibrate_threshold(scores, eps, scorer_id=f"{basis_path.name}:{sha256_file(basis_path)[:16]}",
+    thr = calibrate_threshold(scores, eps, scorer_id=basis_id(basis_path),
                               calibration=f"{','.join(CAL_SUBJECTS)} deployment windows, n={len(scores)}, "
                                           f"simulate_estimated_inputs seed {seed + 7}")
     thr.save(out)
@@ -155,7 +160,7 @@ def build_slu_scorer(model_path: str | os.PathLike[str] | None = None,
     if tau_path and not tp.is_file():
         raise FileNotFoundError(f"tau_mot artefact {tp} does not exist")
     tau = OodThreshold.load(tp) if tp.is_file() else None
-    if tau is not None and tau.scorer_id != f"{ap.name}:{sha256_file(ap)[:16]}":
+    if tau is not None and tau.scorer_id != basis_id(ap):
         raise ValueError(f"tau_mot artefact {tp} was calibrated for scorer {tau.scorer_id}, not {ap.name}; recalibrate it")
     return MotionSluScorer(load_model(mp), basis, tau)
 
