@@ -19,7 +19,10 @@ service; models/README.md), with its own basis and tau from the same S11 windows
 What a miss costs: on separate S5 windows with their real continuation (each OOD set built the same way),
 the window miss rate of the motion service's conformal sets (any joint/step outside its sphere), over
 all windows and over those each detector passes (``set_window_miss_rate_*``).
-``python -m bench.bench_ood [--n-test 1000]``; S5 is subsampled (seeded) to keep it a few minutes.
+Headline false-alarm rates, AUROCs, FPR95 and caught fractions come from every S5 window
+(``bench/ood_population.py``: on 1,000 windows the binomial error of a false-alarm rate is ~0.8 points);
+the seeded 1,000-window subsample keeps them as ``*_subsample`` keys and gives every other figure.
+``python -m bench.bench_ood [--n-test 1000] [--no-population]``.
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ import numpy as np
 import torch
 from scipy.stats import rankdata
 
+from bench.ood_population import population_metrics, population_scores
 from services.motion.chain_calibration import (
     DEFAULT_CHAIN_TAU_PATH,
     SimulatedChain,
@@ -77,6 +81,7 @@ from services.motion.slu_motion import (
     heldout_training_windows,
     sample_windows,
 )
+from services.motion.windows import load_sequences
 
 RESULTS = Path(__file__).resolve().parent / "results" / "ood.json"
 CACHE = Path(__file__).resolve().parents[1] / "runs" / "slu"
@@ -269,6 +274,8 @@ def main() -> None:
     ap.add_argument("--sentinel-basis", type=Path, default=SENTINEL_BASIS_PATH)
     ap.add_argument("--calibration", type=Path, default=Path(DEFAULT_CALIBRATION),
                     help="conformal set artefact for the set-coverage check (the motion service's default)")
+    ap.add_argument("--no-population", dest="population", action="store_false",
+                    help="skip the pass over every S5 window (headline figures then come from the subsample)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -340,12 +347,42 @@ def main() -> None:
         res_["slu_mot_normalised"] = res_["slu_mot"] / np.maximum(res_["jac_norm"], 1e-30)
         return res_
 
+    def lean_scores(x: Inputs) -> dict[str, np.ndarray]:
+        """The detectors with a headline row, on their online paths (factored SLU Jacobian): the population pass."""
+        out: dict[str, list[np.ndarray]] = {k: [] for k in ("slu_mot", "cov_trace", "mahalanobis")}
+        with torch.inference_mode():
+            for lo in range(0, int(x[0].shape[0]), 256):
+                xb = tuple(t[lo:lo + 256] for t in x)
+                batch = rm.prepare(*xb)
+                out["slu_mot"].append(sketched.score_batch(batch).double().numpy())
+                _, sig = wp(*xb)
+                out["cov_trace"].append(torch.diagonal(sig[:, step, sel], dim1=-2, dim2=-1).sum((1, 2)).double().numpy())
+                d = rm.readout_features(batch[0]).double().numpy() - mu
+                out["mahalanobis"].append(np.einsum("bi,ij,bj->b", d, prec, d))
+                if sentinel_paths:
+                    out.setdefault("slu_sentinel", []).append(
+                        sentinel.scorer.score_batch(sentinel.model.prepare(*xb)).double().numpy())
+        res_ = {k: np.concatenate(v) for k, v in out.items()}
+        res_["von_neumann_ratio"] = von_neumann_ratio(x[0].double().numpy())
+        return res_
+
     # Alternative calibration pool (task: exchangeability): training-subject windows outside the GGN subsample.
     train_cal = estimated_inputs(heldout_training_windows(args.n_cal, 31, basis.hyper["n_ggn"], basis.hyper["seed"],
                                                           k_in), 31)
     t0 = time.perf_counter()
     scores = {name: all_scores(x) for name, x in [("cal", cal), ("cal_train", train_cal)] + list(sets.items())}
     score_s = time.perf_counter() - t0
+
+    # ---------------------------------------------------------------- every S5 window (headline figures)
+    pop_s = 0.0
+    pop: dict[str, dict[str, np.ndarray]] = {}
+    if args.population:
+        torch.set_num_threads(os.cpu_count() or 1)  # throughput only; latency is timed apart, one thread
+        t0 = time.perf_counter()
+        pop = population_scores(lean_scores, load_sequences(TEST_SUBJECTS, "deployment"), k_in, speedup=SPEEDUP,
+                                noise_m=NOISE_M)
+        pop_s = time.perf_counter() - t0
+        torch.set_num_threads(1)
 
     # ---------------------------------------------------------------- what a miss costs
     # Do the occupancy sets still hold on the windows a detector lets through? Separate windows with
@@ -413,13 +450,25 @@ def main() -> None:
             r["latency_ms_p50"] = lat[det]["p50"]
             r["latency_ms_p99"] = lat[det]["p99"]
         res[det] = r
+    if pop:  # headline keys: every S5 window; the subsample's figures stay beside them as *_subsample
+        taus = {d: float(res[d]["tau"]) for d in pop["id"] if d in res}  # type: ignore[index]
+        for det, r in population_metrics(pop, taus, auroc, fpr_at_tpr).items():
+            row = res[det]
+            for key, v in r.items():
+                if key in row:  # type: ignore[operator]
+                    row[f"{key}_subsample"] = row[key]  # type: ignore[index]
+                row[key] = v  # type: ignore[index]
+    for det, row in res.items():  # which S5 windows a row's headline figures come from
+        row["s5_windows"] = "every window" if pop and det in pop["id"] else f"subsample of {args.n_test}"  # type: ignore[index]
     cal_variants = {"s11 (shipped)": scores["cal"]["slu_mot"], "training subjects, outside the GGN subsample":
                     scores["cal_train"]["slu_mot"],
                     "mix s11 + training subjects": np.concatenate([scores["cal"]["slu_mot"], scores["cal_train"]["slu_mot"]])}
     res["slu_mot_calibration_sets"] = {
         name: {"tau": conformal_quantile(v, EPS_OOD), "n_cal": int(v.size),
                "false_alarm_rate_s5": float((scores["id"]["slu_mot"] > conformal_quantile(v, EPS_OOD)).mean()),
-               "exceedance_on_s11": float((scores["cal"]["slu_mot"] > conformal_quantile(v, EPS_OOD)).mean())}
+               "exceedance_on_s11": float((scores["cal"]["slu_mot"] > conformal_quantile(v, EPS_OOD)).mean()),
+               **({"false_alarm_rate_s5_population": float((pop["id"]["slu_mot"] > conformal_quantile(v, EPS_OOD)).mean())}
+                  if pop else {})}
         for name, v in cal_variants.items()}
     res["slu_mot_calibration_sets"]["assumptions"] = (  # type: ignore[index]
         "s11: S5 windows exchangeable with windows of another held-out subject (S11, f_mot's validation subject); "
@@ -449,6 +498,15 @@ def main() -> None:
             "set_window_miss_rate_passed_tau_chain": float(miss[sc_ <= tau_chain.tau].mean()) if tau_chain else None,
             "set_window_miss_rate_passed_tau_training_inputs": float(miss[sc_ <= tau_art.tau].mean()) if tau_art else None,
             "coverage": f"ID S5 windows with their real future through the chain; {cov_label}"})
+    if sentinel_paths:  # the optional sentinel on the same chain windows, at its own chain tau (if calibrated)
+        s_tau_path = sentinel_paths[1].with_name(sentinel_paths[1].stem + "_tau_simchain.json")
+        s_tau = OodThreshold.load(s_tau_path) if s_tau_path.is_file() else None
+        si, ss = (np.asarray(sentinel.scorer.score(*chain_sets[n]), dtype=np.float64) for n in ("id", "shuffled"))
+        chain_res["slu_sentinel"] = {
+            "auroc_shuffled": auroc(si, ss), "tau_chain": s_tau.tau if s_tau else None,
+            "false_alarm_rate_tau_chain": float((si > s_tau.tau).mean()) if s_tau else None,
+            "tpr_shuffled_tau_chain": float((ss > s_tau.tau).mean()) if s_tau else None,
+            "false_alarm_rate_tau_training_inputs": float((si > sentinel.tau.tau).mean()) if sentinel.tau else None}
     res["simulated_chain"] = chain_res
     res["shuffled_speed_quintile_edges_m_s"] = [round(float(x), 4) for x in speed_edges]
     res["slu_mot"]["tau_artefact"] = tau_art.tau if tau_art else None  # type: ignore[index]
@@ -472,7 +530,11 @@ def main() -> None:
     res["setup"] = {
         "eps_ood": EPS_OOD, "n_cal": len(scores["cal"]["slu_mot"]), "n_test_per_set": int(args.n_test),
         "calibration": f"{CAL_SUBJECTS} windows through simulate_estimated_inputs",
-        "id_test": f"{TEST_SUBJECTS} seeded subsample of {args.n_test} stride-1 windows (of all S5 windows)",
+        "id_test": (f"headline keys: every stride-1 {TEST_SUBJECTS} deployment window ({int(pop['id']['slu_mot'].size)}; "
+                    f"3x set: {int(pop['heldout_fast3x']['slu_mot'].size)} long windows), bench/ood_population.py; "
+                    f"*_subsample keys and every other figure: a seeded subsample of {args.n_test} windows"
+                    if pop else f"{TEST_SUBJECTS} seeded subsample of {args.n_test} stride-1 windows (of all S5 windows)"),
+        "population_seconds": round(pop_s, 1),
         "ood_sets": {"shuffled": "input frames randomly permuted", "noisy": f"+{NOISE_M} m iid position noise",
                      "heldout": f"S5 played back {SPEEDUP}x faster (held-out motion type)"},
         "model": str(args.model), "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -488,23 +550,32 @@ def main() -> None:
     plot_shuffle_by_speed(scores, {d: res[d]["tau"] for d in plotted},  # type: ignore[index]
                           speed_bin, speed_edges, plot_path, plotted)
 
-    print(f"bench-ood ({args.model.name}; S5 subsample {args.n_test} windows/set, S11 n_cal "
-          f"{res['setup']['n_cal']}, eps_OOD {EPS_OOD})")  # type: ignore[index]
+    where = (f"every S5 window ({int(pop['id']['slu_mot'].size)} ID) for the table, a {args.n_test}-window subsample "
+             "for the rest" if pop else f"S5 subsample {args.n_test} windows/set")
+    print(f"bench-ood ({args.model.name}; {where}, S11 n_cal {res['setup']['n_cal']}, eps_OOD {EPS_OOD})")  # type: ignore[index]
     print(f"{'detector':18s} {'AUROC shuf':>10s} {'AUROC noisy':>11s} {'AUROC 3x':>9s} {'FPR95 shuf':>10s} "
-          f"{'false alarm':>11s} {'p50 ms':>7s}")
+          f"{'false alarm':>11s} {'p50 ms':>7s}  S5 windows")
     for det, r in res.items():
         if not isinstance(r, dict) or "auroc_noisy" not in r:  # detector rows only
             continue
         p50 = r.get("latency_ms_p50")
         print(f"{det:18s} {r['auroc_shuffled']:10.3f} {r['auroc_noisy']:11.3f} {r['auroc_heldout']:9.3f} "
-              f"{r['fpr95_shuffled']:10.3f} {r['false_alarm_rate']:11.3f} {'' if p50 is None else f'{p50:7.2f}'}")
+              f"{r['fpr95_shuffled']:10.3f} {r['false_alarm_rate']:11.3f} {'' if p50 is None else f'{p50:7.2f}':>7s}  "
+              f"{r['s5_windows']}")
+    if pop:
+        print(f"the same on the {args.n_test}-window subsample: " + "; ".join(
+            f"{det} {r['auroc_shuffled_subsample']:.3f} / {r['false_alarm_rate_subsample']:.3f}"  # type: ignore[index]
+            for det, r in res.items() if isinstance(r, dict) and "auroc_shuffled_subsample" in r)
+            + " (AUROC shuffled / false alarms)")
     b = res["basis"]
     print(f"sketched vs dense Pearson {res['sketch_vs_dense_pearson']:.4f} (residual {res['residual_vs_dense_pearson']:.4f}); "
           f"basis p={b['p']} k={b['k']} kept={b['k_kept']} s={b['s']} n={b['n_ggn']} built in {b['build_seconds']} s, "  # type: ignore[index]
           f"peak RSS {b['peak_rss_mb_during_build']} MB; U_S {b['memory_mb_u_s']:.1f} MB")  # type: ignore[index]
     for name, r in res["slu_mot_calibration_sets"].items():  # type: ignore[union-attr]
         if isinstance(r, dict):
-            print(f"SLU_mot tau from {name:45s}: tau {r['tau']:.4g}, false alarms on S5 {r['false_alarm_rate_s5']:.3f}")
+            every = r.get("false_alarm_rate_s5_population")
+            print(f"SLU_mot tau from {name:45s}: tau {r['tau']:.4g}, false alarms on S5 {r['false_alarm_rate_s5']:.3f} "
+                  f"(subsample){'' if every is None else f', {every:.3f} (every window)'}")
     print("AUROC shuffled by source-window speed quintile (edges "
           + ", ".join(f"{x:.2f}" for x in speed_edges) + " m/s): "
           + "; ".join(f"{d} " + " ".join(f"{a:.3f}" for a in res[d]["auroc_shuffled_by_speed_quintile"])  # type: ignore[index]
@@ -530,6 +601,11 @@ def main() -> None:
                   f"{sc['set_window_miss_rate_all']:.4f}, passed at the chain tau "
                   f"{sc['set_window_miss_rate_passed_tau_chain']:.4f}, at the training-input tau "
                   f"{sc['set_window_miss_rate_passed_tau_training_inputs']:.4f}")
+    if isinstance(sen := sc.get("slu_sentinel"), dict) and sen["tau_chain"] is not None:
+        print(f"  slu_sentinel through the chain: AUROC shuffled {sen['auroc_shuffled']:.3f}; its chain tau "
+              f"{sen['tau_chain']:.4g}: false alarms {sen['false_alarm_rate_tau_chain']:.3f}, shuffled caught "
+              f"{sen['tpr_shuffled_tau_chain']:.3f}; its training-input tau: false alarms "
+              f"{sen['false_alarm_rate_tau_training_inputs']:.3f}")
     print(f"SLU_mot sketch-path p50 {lat['slu_mot_sketch_path']['p50']:.2f} ms (memory-lean, offline use)")
     print(f"wrote {args.out} and {plot_path}")
 

@@ -31,16 +31,25 @@ from shared.zenoh_session import DEFAULT_ROUTER, ZenohConfig, open_session
 ROOT = Path(__file__).resolve().parents[1]
 PIPELINE = ("camera", "pose2d", "motion", "shield")
 SIM_CHAIN_TAU = "models/slu_mot_tau_simchain.json"  # services/motion/chain_calibration.py
+DEFAULT_SLU_BASIS = "models/slu_mot.pt"
+
+
+def chain_tau_for(basis: str) -> Path:
+    """Where the chain-calibrated tau of an SLU basis lives: ``<basis stem>_tau_simchain.json`` beside it."""
+    path = Path(basis) if Path(basis).is_absolute() else ROOT / basis
+    return path.with_name(path.stem + "_tau_simchain.json")
 
 
 def simulated_chain_env(env: dict[str, str]) -> dict[str, str]:
     """With the simulated camera and 2D detector (the embedded default), SLU_mot's tau calibrated on
-    that chain (``HRC_MOTION_SLU_TAU``): the training-input tau would flag ~1/3 of its in-distribution
-    windows. Any explicit choice (env or ``--slu-tau`` in ``--motion-args``, which wins) is kept."""
+    that chain (``HRC_MOTION_SLU_TAU``) for the basis in use (``HRC_MOTION_SLU_ARTEFACT``, default the
+    shipped one), when that basis has one: the training-input tau would flag ~1/3 of its
+    in-distribution windows. Any explicit choice (env or ``--slu-tau`` in ``--motion-args``, which
+    wins) is kept; a network without its own basis is left to the service to refuse."""
     simulated = env.get("HRC_CAMERA_BACKEND", "sim") == "sim" and env.get("HRC_POSE2D_BACKEND", "sim") == "sim"
-    default_basis = not env.get("HRC_MOTION_SLU_ARTEFACT") and not env.get("HRC_MOTION_SLU_MODEL")
-    if simulated and default_basis and "HRC_MOTION_SLU_TAU" not in env:
-        return dict(env, HRC_MOTION_SLU_TAU=str(ROOT / SIM_CHAIN_TAU))
+    basis = env.get("HRC_MOTION_SLU_ARTEFACT") or ("" if env.get("HRC_MOTION_SLU_MODEL") else DEFAULT_SLU_BASIS)
+    if simulated and basis and "HRC_MOTION_SLU_TAU" not in env and chain_tau_for(basis).is_file():
+        return dict(env, HRC_MOTION_SLU_TAU=str(chain_tau_for(basis)))
     return env
 
 

@@ -27,9 +27,24 @@ def test_simulated_pipeline_gets_the_chain_calibrated_tau() -> None:
     assert simulated_chain_env({})["HRC_MOTION_SLU_TAU"] == str(ROOT / SIM_CHAIN_TAU)
     assert simulated_chain_env({"HRC_CAMERA_BACKEND": "sim", "HRC_POSE2D_BACKEND": "sim"})["HRC_MOTION_SLU_TAU"]
     for env in ({"HRC_CAMERA_BACKEND": "devices"}, {"HRC_POSE2D_BACKEND": "yolo"},
-                {"HRC_MOTION_SLU_ARTEFACT": "models/slu_sentinel.pt"}, {"HRC_MOTION_SLU_MODEL": "x.pt"}):
+                {"HRC_MOTION_SLU_ARTEFACT": "models/no_chain_tau.pt"}, {"HRC_MOTION_SLU_MODEL": "x.pt"}):
         assert "HRC_MOTION_SLU_TAU" not in simulated_chain_env(env), env
     assert simulated_chain_env({"HRC_MOTION_SLU_TAU": "mine.json"})["HRC_MOTION_SLU_TAU"] == "mine.json"
+    # another basis with its own chain tau (the optional sentinel) gets that one, not the default's
+    sentinel = {"HRC_MOTION_SLU_MODEL": "models/motion_sentinel_j13.pt", "HRC_MOTION_SLU_ARTEFACT": "models/slu_sentinel.pt"}
+    assert simulated_chain_env(sentinel)["HRC_MOTION_SLU_TAU"] == str(ROOT / "models/slu_sentinel_tau_simchain.json")
+
+
+def test_each_chain_tau_artefact_belongs_to_its_basis() -> None:
+    """The launcher's pairing (<basis stem>_tau_simchain.json) is what the service accepts: the tau's
+    scorer id names that basis."""
+    from services.launcher import ROOT, chain_tau_for
+    from services.motion.slu_motion import build_slu_scorer
+
+    for model, basis in ((None, "models/slu_mot.pt"), ("models/motion_sentinel_j13.pt", "models/slu_sentinel.pt")):
+        scorer = build_slu_scorer(model and ROOT / model, ROOT / basis, chain_tau_for(basis))
+        assert scorer.tau is not None and "simulated 2D stage" in scorer.tau.calibration
+        assert scorer.tau.tau > build_slu_scorer(model and ROOT / model, ROOT / basis).tau.tau  # type: ignore[union-attr]
 
 
 def test_the_chain_tau_artefact_belongs_to_the_shipped_basis() -> None:
