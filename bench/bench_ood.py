@@ -40,7 +40,12 @@ import numpy as np
 import torch
 from scipy.stats import rankdata
 
-from bench.ood_population import population_metrics, population_scores
+from bench.ood_population import (
+    false_alarms_by_action,
+    population_metrics,
+    population_scores,
+    window_actions,
+)
 from services.motion.chain_calibration import (
     DEFAULT_CHAIN_TAU_PATH,
     SimulatedChain,
@@ -379,8 +384,9 @@ def main() -> None:
     if args.population:
         torch.set_num_threads(os.cpu_count() or 1)  # throughput only; latency is timed apart, one thread
         t0 = time.perf_counter()
-        pop = population_scores(lean_scores, load_sequences(TEST_SUBJECTS, "deployment"), k_in, speedup=SPEEDUP,
-                                noise_m=NOISE_M)
+        test_seqs = load_sequences(TEST_SUBJECTS, "deployment")
+        pop = population_scores(lean_scores, test_seqs, k_in, speedup=SPEEDUP, noise_m=NOISE_M)
+        pop_actions = window_actions(test_seqs, k_in)
         pop_s = time.perf_counter() - t0
         torch.set_num_threads(1)
 
@@ -458,6 +464,7 @@ def main() -> None:
                 if key in row:  # type: ignore[operator]
                     row[f"{key}_subsample"] = row[key]  # type: ignore[index]
                 row[key] = v  # type: ignore[index]
+            row["false_alarm_rate_by_action"] = false_alarms_by_action(pop["id"][det], pop_actions, taus[det])  # type: ignore[index]
     for det, row in res.items():  # which S5 windows a row's headline figures come from
         row["s5_windows"] = "every window" if pop and det in pop["id"] else f"subsample of {args.n_test}"  # type: ignore[index]
     cal_variants = {"s11 (shipped)": scores["cal"]["slu_mot"], "training subjects, outside the GGN subsample":
@@ -567,6 +574,9 @@ def main() -> None:
             f"{det} {r['auroc_shuffled_subsample']:.3f} / {r['false_alarm_rate_subsample']:.3f}"  # type: ignore[index]
             for det, r in res.items() if isinstance(r, dict) and "auroc_shuffled_subsample" in r)
             + " (AUROC shuffled / false alarms)")
+    for det in ("slu_mot", "slu_sentinel"):
+        if isinstance(by := res.get(det, {}).get("false_alarm_rate_by_action"), dict):  # type: ignore[union-attr]
+            print(f"{det} false alarms by S5 action (every window): " + ", ".join(f"{a} {v:.3f}" for a, v in by.items()))
     b = res["basis"]
     print(f"sketched vs dense Pearson {res['sketch_vs_dense_pearson']:.4f} (residual {res['residual_vs_dense_pearson']:.4f}); "
           f"basis p={b['p']} k={b['k']} kept={b['k_kept']} s={b['s']} n={b['n_ggn']} built in {b['build_seconds']} s, "  # type: ignore[index]

@@ -29,6 +29,17 @@ def all_windows(bank: WindowBank, chunk: int) -> Iterator[np.ndarray]:
         yield bank.gather(np.arange(lo, min(lo + chunk, len(bank))))
 
 
+def window_actions(sequences: list[Sequence], length: int) -> np.ndarray:
+    """The H3.6M action of every window of ``WindowBank(sequences, length)``, in bank order."""
+    return np.concatenate([[s.action] * max(s.positions.shape[0] - length + 1, 0) for s in sequences])
+
+
+def false_alarms_by_action(id_scores: np.ndarray, actions: np.ndarray, tau: float) -> dict[str, float]:
+    """Where the false alarms come from: the rate at tau per action (conformal calibration holds on
+    average over the calibration subject's mix, not per action)."""
+    return {a: float((id_scores[actions == a] > tau).mean()) for a in sorted(set(actions.tolist()))}
+
+
 def population_scores(score_chunk: ScoreChunk, sequences: list[Sequence], k_in: int, *, speedup: int,
                       noise_m: float, chunk: int = 2048, seed: int = 100) -> dict[str, dict[str, np.ndarray]]:
     """Scores per set and detector over every window of ``sequences`` (``load_sequences(S5, "deployment")``);

@@ -3,7 +3,13 @@ import numpy as np
 import torch
 
 from bench.bench_ood import auroc, fpr_at_tpr, von_neumann_ratio
-from bench.ood_population import SETS, population_metrics, population_scores
+from bench.ood_population import (
+    SETS,
+    false_alarms_by_action,
+    population_metrics,
+    population_scores,
+    window_actions,
+)
 from services.motion.windows import Sequence, WindowBank
 
 
@@ -49,3 +55,12 @@ def test_population_metrics_are_the_rates_at_tau_and_the_aurocs() -> None:
     assert r["auroc_shuffled"] == auroc(scores["id"]["d"], scores["shuffled"]["d"]) > r["auroc_heldout"] > r["auroc_noisy"]
     assert r["tpr_at_tau_shuffled"] == (scores["shuffled"]["d"] > tau).mean()
     assert (r["n_id"], r["n_shuffled"], r["n_heldout"]) == (4000, 3000, 2000)
+
+
+def test_window_actions_label_every_window_in_bank_order() -> None:
+    seqs = _sequences()
+    labels = window_actions(seqs, 50)
+    assert labels.size == len(WindowBank(seqs, 50))
+    assert labels.tolist() == ["a0"] * 121 + ["a1"] * 181 + ["a2"] * 11
+    rates = false_alarms_by_action(np.r_[np.zeros(121), np.ones(181), np.zeros(11)], labels, 0.5)
+    assert rates == {"a0": 0.0, "a1": 1.0, "a2": 0.0}
