@@ -281,6 +281,8 @@ def main() -> None:
                     help="conformal set artefact for the set-coverage check (the motion service's default)")
     ap.add_argument("--no-population", dest="population", action="store_false",
                     help="skip the pass over every S5 window (headline figures then come from the subsample)")
+    ap.add_argument("--population-seed", type=int, default=100,
+                    help="seed of the every-window pass (input simulation and shuffles; 100 = the headline)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -385,7 +387,8 @@ def main() -> None:
         torch.set_num_threads(os.cpu_count() or 1)  # throughput only; latency is timed apart, one thread
         t0 = time.perf_counter()
         test_seqs = load_sequences(TEST_SUBJECTS, "deployment")
-        pop = population_scores(lean_scores, test_seqs, k_in, speedup=SPEEDUP, noise_m=NOISE_M)
+        pop = population_scores(lean_scores, test_seqs, k_in, speedup=SPEEDUP, noise_m=NOISE_M,
+                                seed=args.population_seed)
         pop_actions = window_actions(test_seqs, k_in)
         pop_s = time.perf_counter() - t0
         torch.set_num_threads(1)
@@ -541,7 +544,7 @@ def main() -> None:
                     f"3x set: {int(pop['heldout_fast3x']['slu_mot'].size)} long windows), bench/ood_population.py; "
                     f"*_subsample keys and every other figure: a seeded subsample of {args.n_test} windows"
                     if pop else f"{TEST_SUBJECTS} seeded subsample of {args.n_test} stride-1 windows (of all S5 windows)"),
-        "population_seconds": round(pop_s, 1),
+        "population_seconds": round(pop_s, 1), "population_seed": args.population_seed,
         "ood_sets": {"shuffled": "input frames randomly permuted", "noisy": f"+{NOISE_M} m iid position noise",
                      "heldout": f"S5 played back {SPEEDUP}x faster (held-out motion type)"},
         "model": str(args.model), "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
