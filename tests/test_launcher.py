@@ -37,7 +37,8 @@ def test_simulated_pipeline_gets_the_chain_calibrated_tau() -> None:
 
 def test_each_chain_tau_artefact_belongs_to_its_basis() -> None:
     """The launcher's pairing (<basis stem>_tau_simchain.json) is what the service accepts: the tau's
-    scorer id names that basis."""
+    scorer id names that basis (a rebuilt basis without a recalibrated chain tau is refused at start),
+    and the noisier chain gives the larger tau."""
     from services.launcher import ROOT, chain_tau_for
     from services.motion.slu_motion import build_slu_scorer
 
@@ -45,13 +46,3 @@ def test_each_chain_tau_artefact_belongs_to_its_basis() -> None:
         scorer = build_slu_scorer(model and ROOT / model, ROOT / basis, chain_tau_for(basis))
         assert scorer.tau is not None and "simulated 2D stage" in scorer.tau.calibration
         assert scorer.tau.tau > build_slu_scorer(model and ROOT / model, ROOT / basis).tau.tau  # type: ignore[union-attr]
-
-
-def test_the_chain_tau_artefact_belongs_to_the_shipped_basis() -> None:
-    """A rebuilt SLU basis without a recalibrated chain tau is refused at start (scorer_id check)."""
-    from services.launcher import ROOT, SIM_CHAIN_TAU
-    from services.motion.slu_motion import build_slu_scorer
-
-    scorer = build_slu_scorer(tau_path=ROOT / SIM_CHAIN_TAU)
-    assert scorer.tau is not None and "simulated 2D stage" in scorer.tau.calibration
-    assert scorer.tau.tau > build_slu_scorer().tau.tau  # type: ignore[union-attr]  # noisier chain, larger tau
