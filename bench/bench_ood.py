@@ -51,7 +51,7 @@ from services.motion.chain_calibration import (
     SimulatedChain,
     decoded_poses,
 )
-from services.motion.config import DEFAULT_CALIBRATION, MotionSettings
+from services.motion.config import DEFAULT_CALIBRATION, MotionSettings, chain_tau_path
 from services.motion.conformal import (
     CalibrationArtefact,
     CalibrationError,
@@ -327,50 +327,39 @@ def main() -> None:
     wp = WorldPredictor(core).eval()
     step, sel = rm.step, list(rm.joints)
 
-    def all_scores(x: Inputs) -> dict[str, np.ndarray]:
-        out: dict[str, list[np.ndarray]] = {k: [] for k in
-                                            ("slu_mot", "slu_mot_residual", "dense_le", "jac_norm", "cov_trace",
-                                             "mahalanobis")}
-        for lo in range(0, int(x[0].shape[0]), 128):
-            xb = tuple(t[lo:lo + 128] for t in x)
+    def all_scores(x: Inputs, full: bool = True) -> dict[str, np.ndarray]:
+        """Every detector's scores [B]. ``full=False`` (the every-window pass): only the rows with an online
+        path, SLU through the factored Jacobian (the service's path) instead of the dense one."""
+        out: dict[str, list[np.ndarray]] = {}
+
+        def add(name: str, v: torch.Tensor | np.ndarray) -> None:
+            out.setdefault(name, []).append(v.double().numpy() if isinstance(v, torch.Tensor) else v)
+
+        size = 128 if full else 256
+        for lo in range(0, int(x[0].shape[0]), size):
+            xb = tuple(t[lo:lo + size] for t in x)
             batch = rm.prepare(*xb)
-            jac = jacobian(rm, batch)
-            out["slu_mot"].append(sketched.score_jacobian(jac, "paper").double().numpy())
-            out["slu_mot_residual"].append(sketched.score_jacobian(jac, "residual").double().numpy())
-            out["dense_le"].append(dense.score_jacobian(jac, "paper").double().numpy())
-            out["jac_norm"].append(jac.square().sum((1, 2)).double().numpy())
+            if full:
+                jac = jacobian(rm, batch)
+                add("slu_mot", sketched.score_jacobian(jac, "paper"))
+                add("slu_mot_residual", sketched.score_jacobian(jac, "residual"))
+                add("dense_le", dense.score_jacobian(jac, "paper"))
+                add("jac_norm", jac.square().sum((1, 2)))
+            else:
+                add("slu_mot", sketched.score_batch(batch))
             with torch.no_grad():
                 _, sig = wp(*xb)
-            out["cov_trace"].append(torch.diagonal(sig[:, step, sel], dim1=-2, dim2=-1).sum((1, 2)).double().numpy())
+            add("cov_trace", torch.diagonal(sig[:, step, sel], dim1=-2, dim2=-1).sum((1, 2)))
             d = rm.readout_features(batch[0]).double().numpy() - mu
-            out["mahalanobis"].append(np.einsum("bi,ij,bj->b", d, prec, d))
+            add("mahalanobis", np.einsum("bi,ij,bj->b", d, prec, d))
             if sentinel_paths:
                 sb = sentinel.model.prepare(*xb)
-                out.setdefault("slu_sentinel", []).append(
-                    sentinel.scorer.score_jacobian(jacobian(sentinel.model, sb), "paper").double().numpy())
+                add("slu_sentinel", sentinel.scorer.score_jacobian(jacobian(sentinel.model, sb), "paper") if full
+                    else sentinel.scorer.score_batch(sb))
         res_ = {k: np.concatenate(v) for k, v in out.items()}
         res_["von_neumann_ratio"] = von_neumann_ratio(x[0].double().numpy())
-        # extra row: per-sample normalised paper score (fraction of ||J||^2 outside the data subspace)
-        res_["slu_mot_normalised"] = res_["slu_mot"] / np.maximum(res_["jac_norm"], 1e-30)
-        return res_
-
-    def lean_scores(x: Inputs) -> dict[str, np.ndarray]:
-        """The detectors with a headline row, on their online paths (factored SLU Jacobian): the population pass."""
-        out: dict[str, list[np.ndarray]] = {k: [] for k in ("slu_mot", "cov_trace", "mahalanobis")}
-        with torch.inference_mode():
-            for lo in range(0, int(x[0].shape[0]), 256):
-                xb = tuple(t[lo:lo + 256] for t in x)
-                batch = rm.prepare(*xb)
-                out["slu_mot"].append(sketched.score_batch(batch).double().numpy())
-                _, sig = wp(*xb)
-                out["cov_trace"].append(torch.diagonal(sig[:, step, sel], dim1=-2, dim2=-1).sum((1, 2)).double().numpy())
-                d = rm.readout_features(batch[0]).double().numpy() - mu
-                out["mahalanobis"].append(np.einsum("bi,ij,bj->b", d, prec, d))
-                if sentinel_paths:
-                    out.setdefault("slu_sentinel", []).append(
-                        sentinel.scorer.score_batch(sentinel.model.prepare(*xb)).double().numpy())
-        res_ = {k: np.concatenate(v) for k, v in out.items()}
-        res_["von_neumann_ratio"] = von_neumann_ratio(x[0].double().numpy())
+        if full:  # extra row: per-sample normalised paper score (fraction of ||J||^2 outside the data subspace)
+            res_["slu_mot_normalised"] = res_["slu_mot"] / np.maximum(res_["jac_norm"], 1e-30)
         return res_
 
     # Alternative calibration pool (task: exchangeability): training-subject windows outside the GGN subsample.
@@ -387,7 +376,7 @@ def main() -> None:
         torch.set_num_threads(os.cpu_count() or 1)  # throughput only; latency is timed apart, one thread
         t0 = time.perf_counter()
         test_seqs = load_sequences(TEST_SUBJECTS, "deployment")
-        pop = population_scores(lean_scores, test_seqs, k_in, speedup=SPEEDUP, noise_m=NOISE_M,
+        pop = population_scores(lambda x: all_scores(x, full=False), test_seqs, k_in, speedup=SPEEDUP, noise_m=NOISE_M,
                                 seed=args.population_seed)
         pop_actions = window_actions(test_seqs, k_in)
         pop_s = time.perf_counter() - t0
@@ -509,7 +498,7 @@ def main() -> None:
             "set_window_miss_rate_passed_tau_training_inputs": float(miss[sc_ <= tau_art.tau].mean()) if tau_art else None,
             "coverage": f"ID S5 windows with their real future through the chain; {cov_label}"})
     if sentinel_paths:  # the optional sentinel on the same chain windows, at its own chain tau (if calibrated)
-        s_tau_path = sentinel_paths[1].with_name(sentinel_paths[1].stem + "_tau_simchain.json")
+        s_tau_path = chain_tau_path(sentinel_paths[1])
         s_tau = OodThreshold.load(s_tau_path) if s_tau_path.is_file() else None
         si, ss = (np.asarray(sentinel.scorer.score(*chain_sets[n]), dtype=np.float64) for n in ("id", "shuffled"))
         chain_res["slu_sentinel"] = {

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.motion.config import chain_tau_path
 from shared import keys
 from shared.inbox import Inbox
 from shared.logs import setup_logging
@@ -35,9 +36,8 @@ DEFAULT_SLU_BASIS = "models/slu_mot.pt"
 
 
 def chain_tau_for(basis: str) -> Path:
-    """Where the chain-calibrated tau of an SLU basis lives: ``<basis stem>_tau_simchain.json`` beside it."""
-    path = Path(basis) if Path(basis).is_absolute() else ROOT / basis
-    return path.with_name(path.stem + "_tau_simchain.json")
+    """The simulated-chain tau of an SLU basis given as the service takes it (relative to the repo root)."""
+    return chain_tau_path(ROOT / basis)
 
 
 def simulated_chain_env(env: dict[str, str]) -> dict[str, str]:

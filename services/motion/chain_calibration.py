@@ -28,7 +28,7 @@ import torch
 
 from services.camera.rig import calibration, sim_rig
 from services.camera.simulation.replay import ReplayMotion
-from services.motion.config import MotionSettings
+from services.motion.config import MotionSettings, chain_tau_path
 from services.motion.learned_predictor import MODELS_DIR
 from services.motion.ood_threshold import OodThreshold, calibrate_threshold
 from services.motion.service import pose_is_valid
@@ -55,7 +55,7 @@ from shared.metrics import Counters
 log = logging.getLogger(__name__)
 CAMS = ["cam0", "cam1"]
 T0 = 1.7e9  # capture stamps (UNIX s) of the replay (past, so the wire check accepts them)
-DEFAULT_CHAIN_TAU_PATH = MODELS_DIR / "slu_mot_tau_simchain.json"
+DEFAULT_CHAIN_TAU_PATH = chain_tau_path(DEFAULT_BASIS_PATH)  # models/slu_mot_tau_simchain.json
 Noise = Literal["training", "detector"]
 Stream = list[tuple[np.ndarray, list[bytes]]]  # per sequence: placed GT frames [T, 13, 3], encoded Pose3D
 
