@@ -27,7 +27,8 @@ class ZenohConfig(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="HRC_ZENOH_", extra="ignore")
 
     mode: Literal["client", "peer", "router"] = Field("client", description="Zenoh mode")
-    connect: CsvList = Field(default_factory=lambda: [DEFAULT_ROUTER], description="endpoints to connect to")
+    connect: CsvList = Field(default_factory=lambda: [DEFAULT_ROUTER],
+                             description="endpoints to connect to (a router: only routers named here, none by default)")
     listen: CsvList = Field(default_factory=list, description="endpoints to listen on (router: its port)")
     lease_ms: int = Field(1000, ge=100, description="transport lease; keep-alive every lease/4")
     multicast_scouting: bool = Field(False, description="UDP multicast discovery")
@@ -46,7 +47,11 @@ def build_config(cfg: ZenohConfig) -> zenoh.Config:
     put("mode", cfg.mode)
     if cfg.mode == "router":
         put("listen/endpoints", cfg.listen or [DEFAULT_ROUTER])
-        put("connect/endpoints", [e for e in cfg.connect if e not in (cfg.listen or [DEFAULT_ROUTER])])
+        # A router links to other routers only where told to: the client default (the local router) would
+        # join a router on another port to whatever router holds the default one on this host (one cell's
+        # occupancy and shield commands in another's).
+        peers = cfg.connect if "connect" in cfg.model_fields_set else []
+        put("connect/endpoints", [e for e in peers if e not in (cfg.listen or [DEFAULT_ROUTER])])
     else:
         put("connect/endpoints", cfg.connect)
         put("listen/endpoints", cfg.listen)
