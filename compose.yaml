@@ -95,7 +95,8 @@ services:
       HRC_MOTION_PREDICTOR: learned      # or constant_velocity (then HRC_MOTION_MODE: iso13855)
       HRC_MOTION_MODE: conformal
       # tau_mot calibrated on the simulated camera + 2D detector chain (services/motion/chain_calibration.py);
-      # with real cameras, remove it (or calibrate on your own recordings). The optional SLU sentinel
+      # with real cameras, calibrate on recordings of your own chain (python -m services.motion.recorded_calibration,
+      # README) and point this at the result (mount it). The optional SLU sentinel
       # (models/README.md): HRC_MOTION_SLU_MODEL models/motion_sentinel_j13.pt, HRC_MOTION_SLU_ARTEFACT
       # models/slu_sentinel.pt and this set to models/slu_sentinel_tau_simchain.json
       HRC_MOTION_SLU_TAU: models/slu_mot_tau_simchain.json

@@ -130,6 +130,26 @@ def decoded_poses(msgs: list[bytes], max_joint_var_m2: float) -> tuple[np.ndarra
     return joints, covs, ok
 
 
+def all_valid_windows(joints: np.ndarray, covs: np.ndarray, ok: np.ndarray, k_in: int,
+                      stride: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Every ``stride``-th K_I-window of one pose track whose poses are all valid (poses, covariances)."""
+    poses, cs = [], []
+    for end in range(k_in, len(ok) + 1, stride):
+        if ok[end - k_in:end].all():
+            poses.append(joints[end - k_in:end])
+            cs.append(covs[end - k_in:end])
+    return poses, cs
+
+
+def window_scores(poses: list[np.ndarray], covs: list[np.ndarray], slu: MotionSluScorer) -> np.ndarray:
+    """SLU_mot of all-valid windows, as the live scorer computes it (batched)."""
+    if not poses:
+        return np.zeros(0)
+    p = torch.as_tensor(np.stack(poses), dtype=torch.float32)
+    c = torch.as_tensor(np.stack(covs), dtype=torch.float32)
+    return np.asarray(slu.scorer.score(p, c, torch.ones(p.shape[:2])), dtype=np.float64)
+
+
 def chain_tau(seqs: Stream, slu: MotionSluScorer, max_joint_var_m2: float, stride: int,
               scorer_id: str) -> OodThreshold:
     """tau_mot as the conformal (1 - eps_OOD) quantile of SLU_mot on held-out windows through the chain
@@ -138,14 +158,10 @@ def chain_tau(seqs: Stream, slu: MotionSluScorer, max_joint_var_m2: float, strid
     k_in = slu.core.cfg.k_in
     poses, covs = [], []
     for _, msgs in seqs:
-        joints, cov, ok = decoded_poses(msgs, max_joint_var_m2)
-        for end in range(k_in, len(msgs) + 1, stride):
-            if ok[end - k_in:end].all():
-                poses.append(joints[end - k_in:end])
-                covs.append(cov[end - k_in:end])
-    p = torch.as_tensor(np.stack(poses), dtype=torch.float32)
-    c = torch.as_tensor(np.stack(covs), dtype=torch.float32)
-    scores = slu.scorer.score(p, c, torch.ones(p.shape[:2]))
+        p, c = all_valid_windows(*decoded_poses(msgs, max_joint_var_m2), k_in, stride)
+        poses += p
+        covs += c
+    scores = window_scores(poses, covs, slu)
     return calibrate_threshold(scores, EPS_OOD, scorer_id=scorer_id,
                                calibration=f"S11 through the simulated 2D stage + triangulation, {len(scores)} "
                                            f"all-valid windows (stride {stride})")

@@ -17,6 +17,8 @@ class ViewerSettings(BaseSettings):
     port: int = Field(8765, ge=0, le=65535, description="Foxglove WebSocket port")
     scene_mcap: str = Field("", description="live: also write the Foxglove scene to this MCAP file")
     out: str = Field("out/wire.mcap", description="record: MCAP file of the raw msgpack wire messages")
+    record_keys: str = Field("hrc/**", description="record: key expression to record (e.g. hrc/pose/** for a "
+                                                   "tau_mot calibration session, without the camera frames)")
     robot: str = Field("panda", description="robot id of the shield keys")
     image_every: int = Field(1, ge=1, description="forward every n-th camera frame (bandwidth)")
     steps: Literal["all", "ends"] = Field("all", description="occupancy steps drawn: all, or first and last")

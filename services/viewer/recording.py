@@ -49,27 +49,19 @@ def _capture_ns(payload: bytes) -> int:
         return 0
 
 
-class WireRecorder:
-    """Subscribes to ``pattern`` and writes samples from a writer thread (none in the Zenoh callback)."""
+class WireFile:
+    """An MCAP file of raw wire messages: one channel per key, payloads as received (no validation)."""
 
-    def __init__(self, session: zenoh.Session, out: str | Path, pattern: str = "hrc/**") -> None:
+    def __init__(self, out: str | Path, library: str = "hrc viewer") -> None:
         self.path = Path(out)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f: BinaryIO = open(self.path, "wb")
         self._w = Writer(self._f)
-        self._w.start(profile=PROFILE, library="hrc viewer")
+        self._w.start(profile=PROFILE, library=library)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self.count = 0
-        self._q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
-        self._thread.start()
-        self._sub = session.declare_subscriber(pattern, self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            self._q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
     def _channel(self, key: str) -> int:
         ch = self._channels.get(key)
@@ -82,25 +74,54 @@ class WireRecorder:
             ch = self._channels[key] = self._w.register_channel(topic=key, message_encoding=ENCODING, schema_id=sid)
         return ch
 
+    def add(self, key: str, payload: bytes, log_time_ns: int) -> None:
+        seq = self._seq.get(key, 0)
+        self._seq[key] = seq + 1
+        self._w.add_message(channel_id=self._channel(key), log_time=log_time_ns, data=payload,
+                            publish_time=_capture_ns(payload) or log_time_ns, sequence=seq)
+        self.count += 1
+
+    @property
+    def keys(self) -> int:
+        return len(self._channels)
+
+    def close(self) -> None:
+        self._w.finish()
+        self._f.close()
+
+
+class WireRecorder:
+    """Subscribes to ``pattern`` and writes samples from a writer thread (none in the Zenoh callback)."""
+
+    def __init__(self, session: zenoh.Session, out: str | Path, pattern: str = "hrc/**") -> None:
+        self.file = WireFile(out)
+        self.path = self.file.path
+        self._q: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
+        self._thread.start()
+        self._sub = session.declare_subscriber(pattern, self._on)
+
+    @property
+    def count(self) -> int:
+        return self.file.count
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
     def _drain(self) -> None:
         while True:
             item = self._q.get()
             if item is None:
                 return
-            key, payload, t_ns = item
-            seq = self._seq.get(key, 0)
-            self._seq[key] = seq + 1
-            self._w.add_message(channel_id=self._channel(key), log_time=t_ns, data=payload,
-                                publish_time=_capture_ns(payload) or t_ns, sequence=seq)
-            self.count += 1
+            self.file.add(*item)
 
     def close(self) -> None:
         self._sub.undeclare()
         self._q.put(None)
         self._thread.join(10.0)
-        self._w.finish()
-        self._f.close()
-        log.info("recorded %d messages on %d keys to %s", self.count, len(self._channels), self.path)
+        self.file.close()
+        log.info("recorded %d messages on %d keys to %s", self.count, self.file.keys, self.path)
 
 
 def read(path: str | Path) -> Iterator[Recorded]:

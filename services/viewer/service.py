@@ -64,8 +64,8 @@ def run_live(ctx: ServiceContext[ViewerSettings]) -> None:
 
 
 def run_record(ctx: ServiceContext[ViewerSettings]) -> None:
-    rec = WireRecorder(ctx.session, ctx.settings.out)
-    ctx.log.info("recording hrc/** to %s", ctx.settings.out)
+    rec = WireRecorder(ctx.session, ctx.settings.out, ctx.settings.record_keys)
+    ctx.log.info("recording %s to %s", ctx.settings.record_keys, ctx.settings.out)
     try:
         ctx.stop.wait()
     finally:

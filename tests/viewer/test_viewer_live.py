@@ -175,3 +175,21 @@ def _wait(cond, timeout_s: float) -> bool:
             return True
         time.sleep(0.1)
     return False
+
+
+def test_recorder_keeps_only_its_key_expression(client_factory, tmp_path: Path) -> None:
+    """``--record-keys hrc/pose/**``: a tau_mot calibration session without the camera frames."""
+    from services.viewer.recording import WireRecorder, read
+
+    rec = WireRecorder(client_factory(), tmp_path / "poses.mcap", "hrc/pose/**")
+    pub = client_factory()
+    time.sleep(0.5)  # the subscription reaches the router
+    for i in range(5):
+        pub.put(keys.pose3d("h0"), bytes([i]))
+        pub.put(keys.occupancy("h0"), encode(samples.occupancy(i)))
+        time.sleep(0.02)
+    time.sleep(0.5)
+    rec.close()
+    got = list(read(tmp_path / "poses.mcap"))
+    assert [r.key for r in got] == [keys.pose3d("h0")] * 5
+    assert [r.payload for r in got] == [bytes([i]) for i in range(5)]
