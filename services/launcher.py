@@ -112,7 +112,9 @@ class Monitor:
         parts = [f"occupancy {rate:5.1f} Hz"]
         for k, r in sorted(self.occ.latest().items()):
             o = r.msg
-            parts.append(f"{keys.chunk(k, 2)}:{o.mode}{' FALLBACK' if o.fallback else ''} r0={o.radii[0].max():.2f}m")
+            flags = "".join(f" {f.upper()}" for f in o.flags)
+            fb = " FALLBACK" if o.fallback else ""
+            parts.append(f"{keys.chunk(k, 2)}:{o.mode}{fb}{flags} r0={o.radii[0].max():.2f}m")
         for k, r in sorted(self.status.latest().items()):
             s = r.msg
             sep = "-" if s.min_separation_m is None else f"{s.min_separation_m:.2f}m"

@@ -64,3 +64,7 @@ def chunk(key: str, index: int) -> str:
 # Occupancy.flags value: the motion service produced this tick without any pose3d (its watchdog
 # fired: camera/pose2d silent or cut off). A consumer treats it as missing data (the shield stops).
 INPUT_MISSING = "input_missing"
+
+# Occupancy.flags / ShieldStatus.flags value: the online conformal monitor (services/motion/aci.py) sees
+# more misses of the published conformal sets than their epsilon. Advisory: the sets are unchanged.
+ACI_DRIFT = "aci_drift"

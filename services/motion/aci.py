@@ -21,6 +21,7 @@ status flag ``aci_drift``), not as certification.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import deque
@@ -29,8 +30,16 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
+from shared.keys import ACI_DRIFT
+
 log = logging.getLogger(__name__)
-FLAG_NAME = "aci_drift"
+FLAG_NAME = ACI_DRIFT
+
+
+@functools.lru_cache(maxsize=4096)
+def _binom_sf(k: int, n: int, p: float) -> float:
+    """P(X > k), X ~ Binomial(n, p); cached: the monitor asks for the same few (k, n) every tick."""
+    return float(stats.binom.sf(k, n, p))
 
 
 class QuantileTracker:
@@ -96,6 +105,7 @@ class ConformalMonitor:
         self.trackers = [QuantileTracker(epsilon, gamma) for _ in range(k_pred)]
         self._pending: deque[_Pending] = deque()
         self._recent: deque[bool] = deque(maxlen=window)
+        self._misses = 0  # sum(self._recent), kept as it changes (the service checks it every tick)
         self.n_completed = 0
         self.n_unmatched = 0
         self.flag = False
@@ -114,16 +124,21 @@ class ConformalMonitor:
         """Score every pending prediction whose step falls on this capture stamp (within dt/2)."""
         y = np.asarray(pose, dtype=np.float64)
         tol = 0.5 * self.dt
+        due = []
         for p in self._pending:
             k = int(round((stamp - p.stamp) / self.dt))
-            if not 1 <= k <= self.k_pred or abs(stamp - p.stamp - k * self.dt) > tol or p.seen[k - 1]:
-                continue
-            ok = np.isfinite(y).all(-1) & np.isfinite(p.radii[k - 1])
-            if not ok.any():
-                continue
+            if 1 <= k <= self.k_pred and abs(stamp - p.stamp - k * self.dt) <= tol and not p.seen[k - 1]:
+                due.append((p, k))
+        if due:  # all predictions due at this stamp in one pass (the service calls this every tick)
+            centers = np.stack([p.centers[k - 1] for p, k in due])  # [M, J, 3]
+            radii = np.stack([p.radii[k - 1] for p, k in due])  # [M, J]
+            ok = np.isfinite(y).all(-1)[None] & np.isfinite(radii)
             with np.errstate(divide="ignore", invalid="ignore"):
-                s = np.linalg.norm(y[ok] - p.centers[k - 1][ok], axis=-1) / p.radii[k - 1][ok]
-            self._score(p, k, float(np.nanmax(np.where(np.isnan(s), np.inf, s))))
+                s = np.linalg.norm(y[None] - centers, axis=-1) / radii
+            s = np.where(ok, np.where(np.isnan(s), np.inf, s), -np.inf).max(axis=1)
+            for (p, k), score, any_ok in zip(due, s, ok.any(axis=1), strict=True):
+                if any_ok:
+                    self._score(p, k, float(score))
         self._retire(stamp)
         self._update_flag()
 
@@ -138,8 +153,7 @@ class ConformalMonitor:
             if np.isfinite(sc[k - 1]):
                 self._score(p, k, float(sc[k - 1]))
         if p.seen.all():
-            self._recent.append(bool(p.step_miss.any()))
-            self.n_completed += 1
+            self._complete(bool(p.step_miss.any()))
         else:
             self.n_unmatched += 1
         self._update_flag()
@@ -154,19 +168,25 @@ class ConformalMonitor:
         while self._pending and (self._pending[0].seen.all() or now - self._pending[0].stamp > horizon):
             p = self._pending.popleft()
             if p.seen.all():
-                self._recent.append(bool(p.step_miss.any()))
-                self.n_completed += 1
+                self._complete(bool(p.step_miss.any()))
             else:
                 self.n_unmatched += 1
+
+    def _complete(self, miss: bool) -> None:
+        if len(self._recent) == self._recent.maxlen:
+            self._misses -= self._recent[0]
+        self._recent.append(miss)
+        self._misses += miss
+        self.n_completed += 1
 
     def _p_value(self) -> tuple[float, float, int]:
         n = len(self._recent)
         if n == 0:
             return 0.0, 1.0, 0
-        misses = sum(self._recent)
+        misses = self._misses
         n_eff = max(n // self.k_pred, 1)
         m_eff = math.ceil(misses / self.k_pred)  # a burst of overlapping misses counts about once per k_pred
-        return misses / n, float(stats.binom.sf(m_eff - 1, n_eff, self.epsilon)), n
+        return misses / n, _binom_sf(m_eff - 1, n_eff, self.epsilon), n
 
     def _update_flag(self) -> None:
         rate, p, n = self._p_value()

@@ -95,6 +95,11 @@ class MotionSettings(BaseSettings):
                                                    "is replaced by the last finite pose of H, cov hold_cov_m2 I, v=0; "
                                                    "false = the paper's strict NaN")
     hold_cov_m2: float = Field(1.0, gt=0.0, description="covariance (m^2 per axis) of a held pose in H")
+    aci_monitor: bool = Field(True, description="online conformal monitor (services/motion/aci.py): scores the "
+                                                "published conformal sets against the poses measured later; its "
+                                                "drift flag goes out as Occupancy.flags 'aci_drift' (advisory: it "
+                                                "never changes a set)")
+    aci_window: int = Field(1000, ge=20, description="aci monitor: completed predictions in its miss-rate window")
     queue: int = Field(64, ge=1, description="pose3d inbox queue length")
     stats_every_s: float = Field(5.0, gt=0.0, description="log rates and latency this often (s)")
 
@@ -108,6 +113,8 @@ class MotionSettings(BaseSettings):
             raise ValueError("mode=conformal needs calibration_path (a conformal calibration artefact)")
         if self.track_expire_s <= self.max_anchor_age_s:
             raise ValueError(f"track_expire_s={self.track_expire_s} must exceed max_anchor_age_s={self.max_anchor_age_s}")
+        if self.aci_window < self.k_pred:
+            raise ValueError(f"aci_window={self.aci_window} must be >= k_pred={self.k_pred}")
         if not self.humans:
             raise ValueError("humans must name at least one id or '*'")
         if self.slu:

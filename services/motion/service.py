@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from services.motion.aci import ConformalMonitor
 from services.motion.config import MotionSettings
 from services.motion.constant_velocity import ConstantVelocityPredictor
-from services.motion.iso13855 import Anchor, Iso13855Sets
+from services.motion.iso13855 import Anchor, Iso13855Sets, SphereSets
 from services.motion.occupancy_builder import ArtefactRadii, RadiusModel, occupancy_message, predicted_sets
 from services.motion.pipeline import Algorithm1, MotionOODScore, StepResult
 from services.motion.predictor import Predictor
@@ -127,6 +128,7 @@ class Track:
     seq: int = 0
     last_valid_mono: float = 0.0  # monotonic time of the last valid pose (creation time before one)
     expires: bool = True  # tracks found via '*' expire; configured ids persist
+    monitor: ConformalMonitor | None = None  # conformal mode: the online drift monitor of its sets
 
 
 @dataclass
@@ -173,6 +175,8 @@ class MotionService:
                   safety_publisher(self.ctx.session, keys.prediction(human)),
                   safety_publisher(self.ctx.session, keys.occupancy(human)),
                   deadline=now + self.s.watchdog_s, last_valid_mono=now)
+        if self.radius_model is not None and self.s.aci_monitor:
+            t.monitor = ConformalMonitor(self.radius_model.epsilon, self.s.k_pred, self.s.dt, window=self.s.aci_window)
         self.tracks[human] = t
         return t
 
@@ -274,10 +278,12 @@ class MotionService:
             built = predicted_sets(iso, res.means, res.covs, self.radius_model, res.m_age)
             sets, fallback = built.sets, built.fallback
             epsilon, cal_id = self.radius_model.epsilon, self.radius_model.calibration_id
+        flags = [keys.INPUT_MISSING] if missing else []
+        if track.monitor is not None:
+            flags += self.monitor_tick(track.monitor, stamp, pose if res.pose_valid else None, res, sets, fallback)
         occ = occupancy_message(track.human, track.seq, stamp, sets, mode=self.s.mode, v_max=self.s.v_max,
                                 model_id=self.model_id, epsilon=epsilon, calibration_id=cal_id,
-                                fallback=fallback, ood=not (res.pose_valid and not res.motion_ood),
-                                flags=[keys.INPUT_MISSING] if missing else [])
+                                fallback=fallback, ood=not (res.pose_valid and not res.motion_ood), flags=flags)
         track.pub_occ.put(encode(occ))
         t_pub = time.monotonic()
         valid_slots = res.valid
@@ -298,6 +304,19 @@ class MotionService:
             self.stats.latency_ms.append(1e3 * (t_pub - t_rx_mono))
         return res
 
+    def monitor_tick(self, monitor: ConformalMonitor, stamp: float, pose: np.ndarray | None, res: StepResult,
+                     sets: SphereSets, fallback: bool) -> list[str]:
+        """The measured pose scores the earlier predictions' sets for this stamp; a fresh prediction whose
+        sets are all conformal (no ISO fallback step) is recorded. Returns the monitor's flags."""
+        was = monitor.flag
+        if pose is not None:
+            monitor.observe(stamp, pose)
+        if res.accepted and not fallback:
+            monitor.record(stamp, sets.centers[1:], sets.radii[1:])
+        if monitor.flag and not was:
+            self.counters.inc("aci.drift_raised")
+        return monitor.flags
+
     def log_stats(self) -> None:
         st = self.stats
         lat = np.fromiter(st.latency_ms, float) if st.latency_ms else np.zeros(1)
@@ -309,6 +328,12 @@ class MotionService:
             "stats ticks=%d (%.1f/s) latency_ms rx->occupancy p50=%.2f p99=%.2f max=%.2f; tick_ms p50=%.2f "
             "p99=%.2f; humans=%s", st.ticks, rate, np.percentile(lat, 50), np.percentile(lat, 99), lat.max(),
             np.percentile(comp, 50), np.percentile(comp, 99), sorted(self.tracks))
+        for human, track in sorted(self.tracks.items()):
+            if track.monitor is not None and track.monitor.n_completed:
+                m = track.monitor.status()
+                self.log.info("aci %s: certified-set miss rate %.4f over %d predictions (epsilon %g, p=%.2g), adaptive "
+                              "scale max %.2f, flag %s", human, m.miss_rate, m.n_window, track.monitor.epsilon,
+                              m.p_value, max(m.adaptive_scale), m.reason or "none")
 
 
 def run(ctx: ServiceContext[MotionSettings]) -> None:

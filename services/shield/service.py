@@ -104,14 +104,21 @@ def make_command(cfg: ShieldSettings, seq: int, now: float, tick: Tick) -> Shiel
         data_stamp=v.data_stamp, valid_until=now + cfg.command_validity_s, plan_t=tick.plan_t, plan_q=tick.plan_q)
 
 
+def advisory_flags(streams: list[StreamState]) -> list[str]:
+    """The advisory monitor flags (e.g. ``aci_drift``) of the current occupancy messages, for the status;
+    ``input_missing`` is not advisory (the decision already treats it as missing data)."""
+    return sorted({f for x in streams if x.rec is not None for f in x.rec.msg.flags if f != keys.INPUT_MISSING})
+
+
 def make_status(cfg: ShieldSettings, seq: int, now: float, tick: Tick, timer: CycleTimer,
-                counters: dict[str, int], humans: list[str], sp: float) -> ShieldStatus:
+                counters: dict[str, int], humans: list[str], sp: float,
+                flags: list[str] | None = None) -> ShieldStatus:
     p50, p99 = timer.percentiles_ms()
     v, robot = tick.verdict, tick.capsules
     return ShieldStatus(
         seq=seq, stamp=now, robot=cfg.robot, state=v.state, reason=v.text, data_age_s=v.data_age_s,
         min_separation_m=v.clearance_m, sp_iso_m=sp if tick.sp_m is None else tick.sp_m, link_a=robot.a, link_b=robot.b, link_r=robot.r,
-        cycle_ms_p50=p50, cycle_ms_p99=p99, counters=counters, humans=humans)
+        cycle_ms_p50=p50, cycle_ms_p99=p99, counters=counters, humans=humans, flags=flags or [])
 
 
 def run(ctx: ServiceContext[ShieldSettings]) -> None:
@@ -151,7 +158,7 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
                 snap = counters.snapshot()
                 snap["cycle_overruns"] = timer.overruns
                 pub_status.put(encode(make_status(cfg, n, now, tick, timer, snap,
-                                                  sorted({x.human for x in streams}), sp)))
+                                                  sorted({x.human for x in streams}), sp, advisory_flags(streams))))
                 counters.inc("published.status")
             if tick.checked:
                 counters.inc("failsafe.candidates", tick.checked)

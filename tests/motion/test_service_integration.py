@@ -7,6 +7,7 @@ grow from the last valid pose, then turn invalid); valid input afterwards resume
 from __future__ import annotations
 
 import ast
+import contextlib
 import os
 import signal
 import subprocess
@@ -303,40 +304,88 @@ def alternating_slu(settings):
     return lambda poses, covs: 2.0 * (next(calls) % 2)
 
 
-def test_motion_ood_ticks_are_counted(router_endpoint, client_factory):
-    """``ticks.motion_ood`` counts the ticks whose SLU_mot score exceeded tau_mot (the live false-alarm
-    rate on in-distribution input), and agrees with the motion_ood flags on the wire."""
+@contextlib.contextmanager
+def in_process_service(router_endpoint, client_factory, settings, out_key: str, out_cls):
+    """A MotionService running in a thread on the test router; yields (pose3d publisher, messages of
+    ``out_cls`` on ``out_key`` by seq, service). Stops it and checks the thread ended."""
     import logging
 
-    from services.motion.config import MotionSettings
     from services.motion.service import MotionService
     from shared.service import ServiceContext
     from shared.zenoh_session import ZenohConfig
 
-    settings = MotionSettings(k_in=10, predictor="constant_velocity", mode="iso13855",
-                              slu=f"{__name__}:alternating_slu", tau_mot=1.0, humans=["*"])
     ctx = ServiceContext("motion", "test", settings, ZenohConfig(connect=[router_endpoint]), client_factory(),
                          logging.getLogger("motion.test"), threading.Event())
     sess = client_factory()
-    pred: dict[int, MotionPrediction] = {}
-    sub = sess.declare_subscriber(keys.prediction(HUMAN), lambda s: pred.setdefault(
-        (m := decode(MotionPrediction, s.payload.to_bytes())).seq, m))
+    got: dict = {}
+    sub = sess.declare_subscriber(out_key, lambda s: got.setdefault((m := decode(out_cls, s.payload.to_bytes())).seq, m))
     service = MotionService(ctx)
     thread = threading.Thread(target=service.run, daemon=True)
     thread.start()
     pub = sess.declare_publisher(keys.pose3d(HUMAN))
-    time.sleep(0.5)
+    time.sleep(0.5)  # subscriptions reach the router
     try:
-        for seq in range(30):
-            pub.put(encode(valid_pose(seq, time.time())))
-            time.sleep(1 / RATE)
-        time.sleep(0.1)
+        yield pub, got, service
     finally:
         ctx.stop.set()
         thread.join(5)
         sub.undeclare()
+    assert not thread.is_alive()
+
+
+def test_motion_ood_ticks_are_counted(router_endpoint, client_factory):
+    """``ticks.motion_ood`` counts the ticks whose SLU_mot score exceeded tau_mot (the live false-alarm
+    rate on in-distribution input), and agrees with the motion_ood flags on the wire."""
+    from services.motion.config import MotionSettings
+
+    settings = MotionSettings(k_in=10, predictor="constant_velocity", mode="iso13855",
+                              slu=f"{__name__}:alternating_slu", tau_mot=1.0, humans=["*"])
+    with in_process_service(router_endpoint, client_factory, settings, keys.prediction(HUMAN),
+                            MotionPrediction) as (pub, pred, service):
+        for seq in range(30):
+            pub.put(encode(valid_pose(seq, time.time())))
+            time.sleep(1 / RATE)
+        time.sleep(0.1)
     counted = service.counters.get("ticks.motion_ood")
     flagged = sum(m.motion_ood for m in pred.values())
     predicted = service.counters.get("ticks.accepted") + service.counters.get("ticks.shifted")
     assert flagged >= 8 and flagged <= counted <= predicted
     assert abs(counted - predicted / 2) <= 1  # every second scored window
+
+
+def _run_conformal_service(router_endpoint, client_factory, tmp_path, alpha_value: float, n_frames: int):
+    """MotionService in process (constant velocity, conformal sets with a flat alpha, aci window 40) fed a
+    person walking with 1 cm of per-frame jitter; returns (occupancy by seq, counters)."""
+    from services.motion import conformal
+    from services.motion.config import MotionSettings
+
+    art = conformal.make_artefact(np.full((10, 13), alpha_value), epsilon=0.01, calibrator="max_score",
+                                  n_windows=500, n_sequences=5, dt_s=1 / RATE, data={"split": "test"},
+                                  protocol="unit-test", model_id="constant_velocity", model_sha256="0" * 64)
+    path = conformal.save_calibration(art, tmp_path / f"cal_{alpha_value}.json")
+    settings = MotionSettings(k_in=10, predictor="constant_velocity", mode="conformal", slu="",
+                              calibration_path=str(path), humans=["*"], aci_window=40)
+    rng = np.random.default_rng(0)
+    with in_process_service(router_endpoint, client_factory, settings, keys.occupancy(HUMAN),
+                            Occupancy) as (pub, occ, service):
+        t0 = time.time()
+        for seq in range(n_frames):  # capture stamps on the 25 Hz grid, as a camera's
+            msg = valid_pose(seq, t0 + seq / RATE)
+            pub.put(encode(msg.model_copy(update={"joints": msg.joints + rng.normal(0.0, 0.01, (13, 3))})))
+            time.sleep(max(t0 + (seq + 1) / RATE - time.time(), 0.0))
+    return occ, service.counters.snapshot()
+
+
+def test_sets_that_miss_the_measured_poses_raise_aci_drift(router_endpoint, client_factory, tmp_path):
+    """The online monitor runs in the service: sets far too small for the input (alpha 0.05) miss the
+    poses measured later, so after its minimum window the occupancy carries 'aci_drift' (the sets
+    themselves unchanged); sets that cover (alpha 20) never raise it."""
+    occ, counters = _run_conformal_service(router_endpoint, client_factory, tmp_path, 0.05, 90)
+    flagged = [s for s, o in sorted(occ.items()) if keys.ACI_DRIFT in o.flags]
+    assert flagged and counters.get("aci.drift_raised") == 1, counters
+    first = flagged[0]
+    assert first > 30  # needs >= 20 completed predictions (each completes 10 ticks after it was made)
+    assert all(keys.ACI_DRIFT in occ[s].flags for s in occ if s > first)  # no clearing while it keeps missing
+    assert occ[first].mode == "conformal" and not occ[first].fallback
+    occ, counters = _run_conformal_service(router_endpoint, client_factory, tmp_path, 20.0, 90)
+    assert len(occ) > 60 and not any(o.flags for o in occ.values()) and "aci.drift_raised" not in counters

@@ -220,6 +220,27 @@ def test_panda_mode_command_carries_the_verified_plan_to_standstill():
     assert cmd.state == "STOP" and cmd.speed_override == 0.0 and cmd.plan_t.size > 1  # still braking on it
 
 
+def test_status_reports_the_advisory_flags_of_the_occupancy_it_uses():
+    """An occupancy flagged 'aci_drift' by the motion service's monitor shows in the shield status;
+    'input_missing' is not advisory (the decision stops on it) and is not repeated there."""
+    from services.shield.service import PandaMode, advisory_flags, make_status
+    from shared import keys
+    from shared.codec import decode, encode
+    from shared.messages import ShieldStatus
+    from shared.metrics import CycleTimer
+
+    now = time.time()
+    drift = person_occupancy(3.5, stamp=now - 0.05).model_copy(update={"flags": [keys.ACI_DRIFT]})
+    gone = person_occupancy(4.0, stamp=now - 0.05, human="h1").model_copy(update={"flags": [keys.INPUT_MISSING]})
+    streams = [stream(drift, t_rx_mono=10.0), stream(gone, t_rx_mono=10.0), stream(None, t_rx_mono=10.0, human="h2")]
+    assert advisory_flags(streams) == [keys.ACI_DRIFT]
+    assert advisory_flags(streams[1:]) == []
+    tick = PandaMode(CFG).tick(streams[:1], now, 10.0, True, CFG.cycle_s)
+    st = decode(ShieldStatus, encode(make_status(CFG, 1, now, tick, CycleTimer(0.01), {}, ["h0"], 0.8,
+                                                 advisory_flags(streams))))
+    assert st.flags == [keys.ACI_DRIFT]
+
+
 @settings(max_examples=40, deadline=None)
 @given(x=st.floats(0.0, 30.0), extra_age=st.floats(1e-3, 5.0), policy=st.sampled_from(["stop", "worst_case"]),
        ood=st.booleans(), fallback=st.booleans(), silent=st.booleans())
