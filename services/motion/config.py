@@ -70,8 +70,9 @@ class MotionSettings(BaseSettings):
                                     description="a pose with a joint variance above this is OOD (m^2)")
     max_pose_age_s: float = Field(0.2, gt=0.0, description="pose3d older than this (capture stamp) = stale")
     track_expire_s: float = Field(3.0, gt=0.0,
-                                  description="a person seen via '*' with no valid pose for this long is deleted "
-                                              "(occupancy key DELETE); must exceed max_anchor_age_s so the sets "
+                                  description="a person seen via '*' with no pose3d at all (valid or OOD) for this "
+                                              "long is deleted (occupancy key DELETE); one still reported OOD keeps "
+                                              "its key with invalid sets; must exceed max_anchor_age_s so the sets "
                                               "went invalid (robot stopped) first")
     max_anchor_age_s: float = Field(1.0, gt=0.0,
                                     description="ISO sets anchored on an older valid pose are invalid (s)")

@@ -127,6 +127,7 @@ class Track:
     last_stamp: float | None = None
     seq: int = 0
     last_valid_mono: float = 0.0  # monotonic time of the last valid pose (creation time before one)
+    last_seen_mono: float = 0.0  # ... of the last pose3d of any kind: pose2d still reports the person
     expires: bool = True  # tracks found via '*' expire; configured ids persist
     monitor: ConformalMonitor | None = None  # conformal mode: the online drift monitor of its sets
 
@@ -174,7 +175,7 @@ class MotionService:
                                       hold_last_pose=self.s.hold_last_pose, hold_cov_m2=self.s.hold_cov_m2),
                   safety_publisher(self.ctx.session, keys.prediction(human)),
                   safety_publisher(self.ctx.session, keys.occupancy(human)),
-                  deadline=now + self.s.watchdog_s, last_valid_mono=now)
+                  deadline=now + self.s.watchdog_s, last_valid_mono=now, last_seen_mono=now)
         if self.radius_model is not None and self.s.aci_monitor:
             t.monitor = ConformalMonitor(self.radius_model.epsilon, self.s.k_pred, self.s.dt, window=self.s.aci_window)
         self.tracks[human] = t
@@ -211,6 +212,7 @@ class MotionService:
                 return
             track = self._track(msg.human, rec.t_rx_mono)
             self.log.info("tracking human %s", msg.human)
+        track.last_seen_mono = rec.t_rx_mono
         stamp = msg.stamp
         if track.last_stamp is not None:
             n = round((stamp - track.last_stamp) * self.s.rate_hz)
@@ -235,16 +237,19 @@ class MotionService:
 
     def expire(self, now: float) -> None:
         """A person gone for ``track_expire_s`` (its sets invalid since ``max_anchor_age_s``) leaves:
-        DELETE on its keys tells every consumer, which then stops holding its last sets."""
+        DELETE on its keys tells every consumer, which then stops holding its last sets. Gone means no
+        pose3d at all: a person pose2d keeps reporting as OOD is still there, and keeps its key with
+        invalid sets (deleting it would let a shield decide on the other people alone)."""
         for human, track in list(self.tracks.items()):
-            if track.expires and now - track.last_valid_mono > self.s.track_expire_s:
+            if track.expires and now - track.last_seen_mono > self.s.track_expire_s:
                 track.pub_occ.delete()
                 track.pub_pred.delete()
                 track.pub_occ.undeclare()
                 track.pub_pred.undeclare()
                 del self.tracks[human]
                 self.counters.inc("tracks.expired")
-                self.log.info("human %s expired: no valid pose for %.1f s", human, now - track.last_valid_mono)
+                self.log.info("human %s expired: no pose3d for %.1f s (last valid pose %.1f s ago)", human,
+                              now - track.last_seen_mono, now - track.last_valid_mono)
 
     def watchdog(self, now: float) -> None:
         self.expire(now)
