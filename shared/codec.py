@@ -105,4 +105,6 @@ def validate(cls: type[M], data: dict[str, Any]) -> M:
             ctx_err = (err.get("ctx") or {}).get("error")
             if isinstance(ctx_err, WireError):
                 raise ctx_err from None
-        raise WireError("schema", str(exc.errors()[0])[:300]) from None
+        first = exc.errors()[0]
+        reason = "nonfinite" if first.get("type") == "finite_number" else "schema"
+        raise WireError(reason, str(first)[:300]) from None

@@ -80,9 +80,10 @@ def check_stamp(name: str, t: float, now: float | None = None) -> None:
 
 
 class WireModel(BaseModel):
-    """Base of every message: a version field, arrays allowed, unknown fields refused."""
+    """Base of every message: a version field, arrays allowed, unknown fields refused, and no NaN or
+    infinity in any float field (an ``inf`` validity stamp or speed bound would pass every ``<`` check)."""
 
-    model_config = ConfigDict(arbitrary_types_allowed=True, extra="forbid", frozen=False)
+    model_config = ConfigDict(arbitrary_types_allowed=True, extra="forbid", frozen=False, allow_inf_nan=False)
 
     v: int = WIRE_VERSION
 

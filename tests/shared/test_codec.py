@@ -66,7 +66,7 @@ def _tamper(msg, **fields):
         (lambda: _tamper(pose(), covs=encode_array(np.tile(np.array([[1, 2, 0], [0, 1, 0], [0, 0, 1.0]]), (13, 1, 1)))), "not_psd"),
         (lambda: _tamper(pose(), stamp=time.time() + 60), "stamp"),
         (lambda: _tamper(pose(), stamp=12.0), "stamp"),
-        (lambda: _tamper(pose(), stamp=float("nan")), "stamp"),
+        (lambda: _tamper(pose(), stamp=float("nan")), "nonfinite"),
         (lambda: _tamper(pose(), extra_field=1), "schema"),
         (lambda: _tamper(pose(), joints={"dtype": "<f8", "shape": [13, 3], "data": b"123"}), "malformed"),
     ],
@@ -124,3 +124,19 @@ def test_shield_command_state_consistency():
     assert decode(ShieldCommand, encode(c)).state == "STOP"
     with pytest.raises(WireError):
         decode(ShieldCommand, _tamper(c, speed_override=0.5))
+
+
+def test_no_float_field_takes_nan_or_infinity():
+    """docs/wire.md: NaN/Inf are rejected, in scalar fields too (an inf valid_until or v_max would pass
+    every comparison a consumer makes)."""
+    cmd = ShieldCommand(seq=1, stamp=time.time(), robot="panda", state="STOP", speed_override=0.0, reason="x",
+                        valid_until=time.time() + 0.1, plan_t=np.zeros(0), plan_q=np.zeros((0, 7)))
+    cases = [(Occupancy, _tamper(occupancy(), v_max=float("inf"))),
+             (ShieldCommand, _tamper(cmd, valid_until=float("inf"))),
+             (ShieldCommand, _tamper(cmd, speed_override=float("nan"))),
+             (Pose3D, _tamper(pose(joints=None, covs=None, ood=True), ood_score=float("nan")))]
+    for cls, payload in cases:
+        with pytest.raises(WireError) as e:
+            decode(cls, payload)
+        assert e.value.reason == "nonfinite", (cls.__name__, e.value)
+    assert decode(ShieldCommand, encode(cmd)).valid_until == cmd.valid_until
