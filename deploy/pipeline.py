@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.netns import Lab
+from services.launcher import simulated_chain_env
 
 log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,7 +76,9 @@ class Deployment:
     # ------------------------------------------------------------ processes
     def _env(self) -> dict[str, str]:
         extra = {"HRC_ZENOH_CONFIG_FILE": self.zenoh_config_file} if self.zenoh_config_file else {}
-        return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", **extra, **self.env)
+        # as the launcher: on the simulated chain, SLU_mot's tau calibrated for that chain
+        return simulated_chain_env(dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", **extra, **self.env),
+                                   self.service_args)
 
     def _spawn(self, p: Proc) -> None:
         out = open(self.log_dir / f"{p.name}.log", "ab")

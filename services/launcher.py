@@ -40,13 +40,28 @@ def chain_tau_for(basis: str) -> Path:
     return chain_tau_path(ROOT / basis)
 
 
-def simulated_chain_env(env: dict[str, str]) -> dict[str, str]:
+def _flag(argv: list[str], name: str) -> str | None:
+    """The value of ``--name X`` / ``--name=X`` in a child's extra flags (the last one wins, as argparse)."""
+    value = None
+    for i, a in enumerate(argv):
+        if a == f"--{name}" and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif a.startswith(f"--{name}="):
+            value = a.split("=", 1)[1]
+    return value
+
+
+def simulated_chain_env(env: dict[str, str], extra: dict[str, list[str]] | None = None) -> dict[str, str]:
     """With the simulated camera and 2D detector (the embedded default), SLU_mot's tau calibrated on
     that chain (``HRC_MOTION_SLU_TAU``) for the basis in use (``HRC_MOTION_SLU_ARTEFACT``, default the
     shipped one), when that basis has one: the training-input tau would flag ~1/3 of its
     in-distribution windows. Any explicit choice (env or ``--slu-tau`` in ``--motion-args``, which
-    wins) is kept; a network without its own basis is left to the service to refuse."""
-    simulated = env.get("HRC_CAMERA_BACKEND", "sim") == "sim" and env.get("HRC_POSE2D_BACKEND", "sim") == "sim"
+    wins) is kept; a network without its own basis is left to the service to refuse. ``extra``: the
+    children's extra flags (``--camera-args "--backend devices"`` also means real sensors)."""
+    extra = extra or {}
+    camera = _flag(extra.get("camera", []), "backend") or env.get("HRC_CAMERA_BACKEND", "sim")
+    pose2d = _flag(extra.get("pose2d", []), "backend") or env.get("HRC_POSE2D_BACKEND", "sim")
+    simulated = camera == "sim" and pose2d == "sim"
     basis = env.get("HRC_MOTION_SLU_ARTEFACT") or ("" if env.get("HRC_MOTION_SLU_MODEL") else DEFAULT_SLU_BASIS)
     if simulated and basis and "HRC_MOTION_SLU_TAU" not in env and chain_tau_for(basis).is_file():
         return dict(env, HRC_MOTION_SLU_TAU=str(chain_tau_for(basis)))
@@ -162,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     if ns.render:
         (ROOT / ns.render).parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONUNBUFFERED="1")
-    env = simulated_chain_env(env)
     extra = {n: getattr(ns, f"{n}_args").split() for n in PIPELINE}
+    env = simulated_chain_env(env, extra)
     children = build_children(ns.endpoint, not ns.no_router, ns.render or None, ns.duration, extra, ns.render_nice)
 
     stop = threading.Event()

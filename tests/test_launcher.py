@@ -30,6 +30,12 @@ def test_simulated_pipeline_gets_the_chain_calibrated_tau() -> None:
                 {"HRC_MOTION_SLU_ARTEFACT": "models/no_chain_tau.pt"}, {"HRC_MOTION_SLU_MODEL": "x.pt"}):
         assert "HRC_MOTION_SLU_TAU" not in simulated_chain_env(env), env
     assert simulated_chain_env({"HRC_MOTION_SLU_TAU": "mine.json"})["HRC_MOTION_SLU_TAU"] == "mine.json"
+    # a backend chosen through a child's extra flags counts as much as its env var (argparse: last wins)
+    for extra in ({"pose2d": ["--backend", "yolo"]}, {"camera": ["--seed", "1", "--backend=devices"]},
+                  {"pose2d": ["--backend", "sim", "--backend", "yolo"]}):
+        assert "HRC_MOTION_SLU_TAU" not in simulated_chain_env({}, extra), extra
+    assert "HRC_MOTION_SLU_TAU" in simulated_chain_env({"HRC_POSE2D_BACKEND": "yolo"}, {"pose2d": ["--backend", "sim"]})
+    assert "HRC_MOTION_SLU_TAU" in simulated_chain_env({}, {"camera": ["--seed", "1"]})
     # another basis with its own chain tau (the optional sentinel) gets that one, not the default's
     sentinel = {"HRC_MOTION_SLU_MODEL": "models/motion_sentinel_j13.pt", "HRC_MOTION_SLU_ARTEFACT": "models/slu_sentinel.pt"}
     assert simulated_chain_env(sentinel)["HRC_MOTION_SLU_TAU"] == str(ROOT / "models/slu_sentinel_tau_simchain.json")
