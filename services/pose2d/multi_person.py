@@ -37,7 +37,7 @@ class MultiPersonEstimator:
                                      prefix=settings.track_prefix)
 
     def estimate(self, tick: StereoInput, dets: dict[str, list[Detection2D]], source: str) -> list[Pose3D]:
-        """Poses of every live track at this tick (sorted by id); a track's first pose is valid."""
+        """Poses of every live track at this tick (sorted by id); a track's first pose may be OOD."""
         v1, v2 = dets.get(self.cams[0], []), dets.get(self.cams[1], [])
         pairs, un1, un2 = self.associator.associate(v1, v2, self.tracker.predicted(tick.stamp))
         if un1 or un2:
@@ -49,7 +49,7 @@ class MultiPersonEstimator:
             extra = ("lr_swap_suspected",) if p.mirrored else ()
             pose = self.stereo.estimate_pair(tick, v1[p.i1], d2, UNASSIGNED, source, extra)
             poses.append(pose)
-            obs.append(Observation(centroid(pose.joints) if pose.joints is not None else None, not pose.ood))
+            obs.append(Observation(centroid(pose.joints) if pose.joints is not None else None))
         step = self.tracker.step(tick.stamp, obs)
         for tid in step.started:
             self.counters.inc("tracking.started")
@@ -59,7 +59,7 @@ class MultiPersonEstimator:
             self.log.info("track %s expired at seq=%d (unseen for > %.2f s)", tid, tick.seq, self.s.track_expire_s)
         out: list[Pose3D] = []
         for pose, tid in zip(poses, step.ids):
-            if tid is None:  # an OOD person no track explains: never published under an invented id
+            if tid is None:  # no 3D at all (failed triangulation) and no track explains it: nothing to place
                 self.counters.inc("tracking.dropped")
                 continue
             out.append(pose.model_copy(update={"human": tid}))

@@ -6,8 +6,11 @@ cost of (observation, track) is the 3D distance to that prediction, gated by ``g
 ``gate_speed_mps`` times the time since the track was last seen (a person can have walked that far
 meanwhile). linear_sum_assignment picks the assignment; a track nobody matched stays alive (its id
 publishes OOD ``missing_person``) until ``expire_s`` after its last sighting, then it is dropped; an
-observation no track takes starts a new id, but only from a valid pose (a garbage triangulation must
-not spawn a person).
+observation no track takes starts a new id if it has a 3D centroid, OOD or not: a person seen in both
+views is there even when its pose is OOD (low confidence, a suspected left/right swap, SLU_2D), and its id
+then publishes that OOD pose, so the motion service's sets for it are invalid and a shield stops for it
+instead of never hearing of it. A triangulation that failed its checks has no joints, so no centroid,
+and spawns nothing.
 """
 from __future__ import annotations
 
@@ -37,11 +40,9 @@ class PersonTrack:
 
 @dataclass(frozen=True)
 class Observation:
-    """A person triangulated this tick: its centroid (None: no usable 3D) and whether its pose is valid
-    (only a valid pose may start a new track)."""
+    """A person triangulated this tick: its centroid (None: no usable 3D, so no track either)."""
 
     centroid: np.ndarray | None
-    valid: bool
 
 
 @dataclass
@@ -111,7 +112,7 @@ class PersonTracker:
             else:
                 out.missing.append(t.id)
         for i, o in enumerate(obs):
-            if ids[i] is None and o.valid and o.centroid is not None:
+            if ids[i] is None and o.centroid is not None:
                 tid = self._new_id()
                 self.tracks[tid] = PersonTrack(tid, np.asarray(o.centroid, float), np.zeros(3), stamp, stamp)
                 ids[i] = tid

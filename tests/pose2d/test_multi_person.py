@@ -147,7 +147,8 @@ def test_side_by_side_along_baseline_no_ghosts_thanks_to_tracks():
 
 def test_lr_swap_in_one_view_is_paired_and_flagged():
     """Baseline vertical: a left/right swap moves joints across the epipolar lines. A swapped pair keeps
-    its track but is OOD; as the first sighting it starts no track (an OOD pose never does)."""
+    its track but is OOD; as the first sighting it starts a track all the same and publishes OOD under it
+    (a person seen in both views is there, even with a suspect pose)."""
     calib = Calibration(stamp=time.time(), cameras=[camera("low", (0.3, -3.0, 0.5)), camera("high", (0.0, -3.2, 2.2))])
     uv1, uv2 = project(calib.cameras[0], STANDING), project(calib.cameras[1], STANDING)
     from services.pose2d.simulated_detector import person_box
@@ -168,8 +169,11 @@ def test_lr_swap_in_one_view_is_paired_and_flagged():
     assert pose.human == first.human and pose.ood and "lr_swap_suspected" in pose.ood_reason and pose.joints is not None
     assert np.abs(pose.joints - STANDING).max() < 0.05  # triangulated with the swap undone
     fresh = MultiPersonEstimator(calib, Pose2DSettings(cross_view="fixed"), Counters())
-    assert fresh.estimate(StereoInput(t, 1, est.cams), {"low": [good1], "high": [swapped2]}, "test") == []
-    assert fresh.counters.get("tracking.dropped") == 1
+    (new,) = fresh.estimate(StereoInput(t, 1, est.cams), {"low": [good1], "high": [swapped2]}, "test")
+    assert new.ood and "lr_swap_suspected" in new.ood_reason and new.human == "h0"
+    assert fresh.counters.get("tracking.started") == 1 and fresh.counters.get("tracking.dropped") == 0
+    (again,) = fresh.estimate(StereoInput(t + DT, 2, est.cams), {"low": [good1], "high": [good2]}, "test")
+    assert again.human == "h0" and not again.ood  # the same id once its pose is valid
 
 
 def test_truth_grouper_completes_ticks_and_learns_new_people():
