@@ -1,8 +1,9 @@
 """The runtime every service's ``__main__`` uses: flags, logging, Zenoh, liveliness, clean stop.
 
 A service supplies its settings class and a ``run(ctx)`` function that loops until
-``ctx.stop.is_set()``. SIGINT/SIGTERM (and ``--duration``) set the stop event; the session and the
-liveliness token are closed in ``finally`` so an interrupted run still reports its counters."""
+``ctx.stop.is_set()`` and calls ``ctx.ready()`` once set up (that declares its liveliness token).
+SIGINT/SIGTERM (and ``--duration``) set the stop event; the session and the token are closed in
+``finally`` so an interrupted run still reports its counters."""
 from __future__ import annotations
 
 import argparse
@@ -37,6 +38,15 @@ class ServiceContext(Generic[S]):
     log: logging.Logger
     stop: threading.Event
     counters: Counters = field(default_factory=Counters)
+    token: object | None = None  # the liveliness token, once ready() declared it
+
+    def ready(self) -> None:
+        """Declare this service's liveliness token: up *and* set up (models loaded, calibration fetched,
+        publishers declared). Watchers (the shield for its producer, compose's healthcheck, the fault
+        bench's "back") then never take a half-started service for a working one. Idempotent."""
+        if self.token is None:
+            self.token = declare_alive(self.session, self.name, self.instance)
+            self.log.info("ready: liveliness token declared")
 
 
 def default_instance(service: str) -> str:
@@ -82,20 +92,18 @@ def run_service(service: str, settings_cls: type[S], run: Callable[[ServiceConte
     except InterruptedError:
         log.info("stopped before a router was reachable")
         return 0
-    token = None
     ctx = ServiceContext(service, instance, settings, zcfg, session, log, stop)
     try:
-        token = declare_alive(session, service, instance)
-        run(ctx)
+        run(ctx)  # calls ctx.ready() once it is set up
         return 0
     except Exception:
         log.exception("%s failed", service)
         return 1
     finally:
         log.info("counters %s", ctx.counters.snapshot())
-        if token is not None:
+        if ctx.token is not None:
             try:
-                token.undeclare()
+                ctx.token.undeclare()  # type: ignore[attr-defined]
             except Exception:  # session may already be gone; closing below is what matters
                 log.debug("token undeclare failed", exc_info=True)
         session.close()

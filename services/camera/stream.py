@@ -154,6 +154,7 @@ class CameraStream:
 
 def run(ctx: ServiceContext[CameraSettings]) -> None:
     stream = CameraStream(ctx)
+    ctx.ready()
     s = ctx.settings
     ctx.log.info("camera backend %s: %s at %.1f Hz, render=%s", s.backend,
                  [c.cam for c in stream.backend.cameras], s.rate_hz, s.render)

@@ -183,6 +183,7 @@ class MotionService:
 
     # ------------------------------------------------------------------ loop
     def run(self) -> None:
+        self.ctx.ready()  # models, scorer and calibration are loaded: only now does the shield see motion alive
         next_stats = time.monotonic() + self.s.stats_every_s
         try:
             while not self.ctx.stop.is_set():

@@ -179,6 +179,7 @@ def run(ctx: ServiceContext[Pose2DSettings]) -> None:
     if calib is None:
         return
     node = Pose2DNode(ctx.session, s, calib, ctx.counters, log)
+    ctx.ready()
     if s.backend != "sim":
         from services.pose2d.image_loop import run_images  # image backends: frames paired by seq
 

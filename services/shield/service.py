@@ -131,6 +131,7 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
     pub_cmd = safety_publisher(ctx.session, keys.shield_command(cfg.robot))
     pub_status = safety_publisher(ctx.session, keys.shield_status(cfg.robot))
     timer = CycleTimer(cfg.cycle_s)
+    ctx.ready()
     log.info("shield %s: model %s, cycle %.1f ms, v_human %.2f m/s, T_r+T_s %.3f s, S_p %.3f m, policy %s",
              cfg.robot, cfg.robot_model, cfg.cycle_s * 1e3, cfg.v_human,
              cfg.reaction_time_s + cfg.stopping_time_s, sp, cfg.degraded_policy)

@@ -46,6 +46,7 @@ def run_live(ctx: ServiceContext[ViewerSettings]) -> None:
     ]
     cal = threading.Thread(target=fetch_calibration, args=(ctx, viewer), name="calibration", daemon=True)
     cal.start()
+    ctx.ready()
     try:
         while not ctx.stop.is_set():
             busy = False
@@ -66,6 +67,7 @@ def run_live(ctx: ServiceContext[ViewerSettings]) -> None:
 def run_record(ctx: ServiceContext[ViewerSettings]) -> None:
     rec = WireRecorder(ctx.session, ctx.settings.out, ctx.settings.record_keys)
     ctx.log.info("recording %s to %s", ctx.settings.record_keys, ctx.settings.out)
+    ctx.ready()
     try:
         ctx.stop.wait()
     finally:

@@ -318,7 +318,8 @@ def in_process_service(router_endpoint, client_factory, settings, out_key: str, 
                          logging.getLogger("motion.test"), threading.Event())
     sess = client_factory()
     got: dict = {}
-    sub = sess.declare_subscriber(out_key, lambda s: got.setdefault((m := decode(out_cls, s.payload.to_bytes())).seq, m))
+    sub = sess.declare_subscriber(out_key, lambda s: got.setdefault(
+        (m := decode(out_cls, s.payload.to_bytes())).seq, m))
     service = MotionService(ctx)
     thread = threading.Thread(target=service.run, daemon=True)
     thread.start()
@@ -389,3 +390,36 @@ def test_sets_that_miss_the_measured_poses_raise_aci_drift(router_endpoint, clie
     assert occ[first].mode == "conformal" and not occ[first].fallback
     occ, counters = _run_conformal_service(router_endpoint, client_factory, tmp_path, 20.0, 90)
     assert len(occ) > 60 and not any(o.flags for o in occ.values()) and "aci.drift_raised" not in counters
+
+
+def test_motion_is_alive_only_once_set_up(router_endpoint, client_factory):
+    """The liveliness token (what the shield waits for, and the fault bench's "back") is declared when the
+    service is ready to tick, not when its process reached the router."""
+    import logging
+
+    from services.motion.config import MotionSettings
+    from services.motion.service import MotionService
+    from shared.liveliness import AliveWatcher
+    from shared.service import ServiceContext
+    from shared.zenoh_session import ZenohConfig
+
+    watcher = AliveWatcher(client_factory())
+    settings = MotionSettings(k_in=10, predictor="constant_velocity", mode="iso13855", slu="", humans=["*"])
+    ctx = ServiceContext("motion", "ready-test", settings, ZenohConfig(connect=[router_endpoint]), client_factory(),
+                         logging.getLogger("motion.test"), threading.Event())
+    service = MotionService(ctx)
+    time.sleep(0.5)
+    assert not watcher.service_alive("motion")  # connected, but not ticking yet
+    thread = threading.Thread(target=service.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while not watcher.service_alive("motion") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert watcher.service_alive("motion")
+        token = ctx.token
+        ctx.ready()  # idempotent
+        assert ctx.token is token
+    finally:
+        ctx.stop.set()
+        thread.join(5)

@@ -129,7 +129,7 @@ def test_record_read_back_and_replay(router_endpoint: str, client_factory, tmp_p
     proc = _spawn(["record", "--zenoh-connect", router_endpoint, "--out", str(out)], tmp_path / "record.log")
     pub = client_factory()
     try:
-        # The recorder is up once its liveliness token shows (run_service declares it after the session opens).
+        # The recorder is up once its liveliness token shows (declared once its subscriber is up: ctx.ready()).
         assert _wait(lambda: any(r.ok for r in pub.liveliness().get("hrc/alive/viewer/*", timeout=1.0)), 30)
         time.sleep(0.5)
         sent = [samples.occupancy(i) for i in range(30)]
