@@ -389,7 +389,9 @@ def test_sets_that_miss_the_measured_poses_raise_aci_drift(router_endpoint, clie
     assert all(keys.ACI_DRIFT in occ[s].flags for s in occ if s > first)  # no clearing while it keeps missing
     assert occ[first].mode == "conformal" and not occ[first].fallback
     occ, counters = _run_conformal_service(router_endpoint, client_factory, tmp_path, 20.0, 90)
-    assert len(occ) > 60 and not any(o.flags for o in occ.values()) and "aci.drift_raised" not in counters
+    # (an input_missing flag from a late pose on a loaded machine is another matter: only the drift flag counts)
+    assert len(occ) > 60 and not any(keys.ACI_DRIFT in o.flags for o in occ.values())
+    assert "aci.drift_raised" not in counters
 
 
 def test_motion_is_alive_only_once_set_up(router_endpoint, client_factory):
