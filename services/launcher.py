@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.motion.config import chain_tau_path
+from services.motion.config import DEFAULT_SLU_BASIS, chain_tau_path
 from shared import keys
 from shared.inbox import Inbox
 from shared.logs import setup_logging
@@ -31,12 +31,11 @@ from shared.zenoh_session import DEFAULT_ROUTER, ZenohConfig, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
 PIPELINE = ("camera", "pose2d", "motion", "shield")
-SIM_CHAIN_TAU = "models/slu_mot_tau_simchain.json"  # services/motion/chain_calibration.py
-DEFAULT_SLU_BASIS = "models/slu_mot.pt"
 
 
 def chain_tau_for(basis: str) -> Path:
-    """The simulated-chain tau of an SLU basis given as the service takes it (relative to the repo root)."""
+    """The simulated-chain tau of an SLU basis given as the service takes it (relative to the repo root,
+    or absolute)."""
     return chain_tau_path(ROOT / basis)
 
 
@@ -62,7 +61,7 @@ def simulated_chain_env(env: dict[str, str], extra: dict[str, list[str]] | None 
     camera = _flag(extra.get("camera", []), "backend") or env.get("HRC_CAMERA_BACKEND", "sim")
     pose2d = _flag(extra.get("pose2d", []), "backend") or env.get("HRC_POSE2D_BACKEND", "sim")
     simulated = camera == "sim" and pose2d == "sim"
-    basis = env.get("HRC_MOTION_SLU_ARTEFACT") or ("" if env.get("HRC_MOTION_SLU_MODEL") else DEFAULT_SLU_BASIS)
+    basis = env.get("HRC_MOTION_SLU_ARTEFACT") or ("" if env.get("HRC_MOTION_SLU_MODEL") else str(DEFAULT_SLU_BASIS))
     if simulated and basis and "HRC_MOTION_SLU_TAU" not in env and chain_tau_for(basis).is_file():
         return dict(env, HRC_MOTION_SLU_TAU=str(chain_tau_for(basis)))
     return env

@@ -22,9 +22,9 @@ def test_a_niced_child_process_runs_at_the_added_niceness(tmp_path) -> None:
 def test_simulated_pipeline_gets_the_chain_calibrated_tau() -> None:
     """Sim camera + sim 2D detector (the default): tau_mot from the chain calibration; real sensors,
     another SLU network/basis or an explicit tau: left alone."""
-    from services.launcher import ROOT, SIM_CHAIN_TAU, simulated_chain_env
+    from services.launcher import ROOT, simulated_chain_env
 
-    assert simulated_chain_env({})["HRC_MOTION_SLU_TAU"] == str(ROOT / SIM_CHAIN_TAU)
+    assert simulated_chain_env({})["HRC_MOTION_SLU_TAU"] == str(ROOT / "models/slu_mot_tau_simchain.json")
     assert simulated_chain_env({"HRC_CAMERA_BACKEND": "sim", "HRC_POSE2D_BACKEND": "sim"})["HRC_MOTION_SLU_TAU"]
     for env in ({"HRC_CAMERA_BACKEND": "devices"}, {"HRC_POSE2D_BACKEND": "yolo"},
                 {"HRC_MOTION_SLU_ARTEFACT": "models/no_chain_tau.pt"}, {"HRC_MOTION_SLU_MODEL": "x.pt"}):

@@ -21,6 +21,7 @@ DEFAULT_MODEL = _MODELS / "motion_deployment_j13.pt"
 # window 98.80 %, a contact in one sprint seed); the session one held (99.23 % estimated inputs,
 # 99.61 % GT; no contact in any shield scenario or seed). bench/results/conformal*.json, shield.json.
 DEFAULT_CALIBRATION = _MODELS / "calibration_motion_deployment_j13_maxscore_session_eps0.01_estinputs.json"
+DEFAULT_SLU_BASIS = _MODELS / "slu_mot.pt"  # SLU_mot's basis for DEFAULT_MODEL (services/motion/slu_motion.py)
 from shared.reachability import DEPLOYMENT_SPEED
 
 

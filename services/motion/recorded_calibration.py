@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import zenoh
 
 from services.motion.chain_calibration import all_valid_windows, window_scores
 from services.motion.config import MotionSettings
@@ -63,9 +64,11 @@ class Recording:
     counters: Counters = field(default_factory=Counters)
 
 
+_POSE3D = zenoh.KeyExpr(keys.ALL_POSE3D)
+
+
 def is_pose3d_key(key: str) -> bool:
-    parts = key.split("/")
-    return len(parts) == 4 and parts[0] == keys.ROOT and parts[1] == "pose" and parts[3] == "pose3d"
+    return _POSE3D.intersects(zenoh.KeyExpr(key))
 
 
 def tick_slots(stamps: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:

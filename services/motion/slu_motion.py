@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from services.motion.config import DEFAULT_SLU_BASIS
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, MODELS_DIR, load_model
 from services.motion.model import DCTFormer
 from services.motion.ood_threshold import OodThreshold, calibrate_threshold
@@ -40,7 +41,7 @@ from services.motion.windows import WindowBank, load_sequences
 from shared.artefacts import update_manifest
 
 log = logging.getLogger(__name__)
-DEFAULT_BASIS_PATH = MODELS_DIR / "slu_mot.pt"
+DEFAULT_BASIS_PATH = DEFAULT_SLU_BASIS
 DEFAULT_TAU_PATH = MODELS_DIR / "slu_mot_tau.json"
 SENTINEL_MODEL_PATH = MODELS_DIR / "motion_sentinel_j13.pt"
 SENTINEL_BASIS_PATH = MODELS_DIR / "slu_sentinel.pt"

@@ -82,7 +82,7 @@ class WireFile:
         self.count += 1
 
     @property
-    def keys(self) -> int:
+    def n_keys(self) -> int:
         return len(self._channels)
 
     def close(self) -> None:
@@ -121,7 +121,7 @@ class WireRecorder:
         self._q.put(None)
         self._thread.join(10.0)
         self.file.close()
-        log.info("recorded %d messages on %d keys to %s", self.count, self.file.keys, self.path)
+        log.info("recorded %d messages on %d keys to %s", self.count, self.file.n_keys, self.path)
 
 
 def read(path: str | Path) -> Iterator[Recorded]:
