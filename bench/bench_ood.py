@@ -47,7 +47,6 @@ from bench.ood_population import (
     window_actions,
 )
 from services.motion.chain_calibration import (
-    DEFAULT_CHAIN_TAU_PATH,
     SimulatedChain,
     decoded_poses,
 )
@@ -75,8 +74,12 @@ from services.motion.slu_motion import (
     DEFAULT_BASIS_PATH,
     EPS_OOD,
     GGN_SUBJECTS,
+    KEPT_DIRECTIONS,
+    LANCZOS_STEPS,
+    N_GGN,
     SENTINEL_BASIS_PATH,
     SENTINEL_MODEL_PATH,
+    SKETCH_SIZE,
     TEST_SUBJECTS,
     batches_of,
     build,
@@ -221,7 +224,7 @@ def ensure_artefacts(model_path: Path, basis_path: Path, rebuild: bool) -> None:
     tau_path = basis_path.with_name(basis_path.stem + "_tau.json")
     if not ok:
         print(f"building SLU_mot basis {basis_path} for {model_path} (offline, once)")
-        build(model_path, basis_path, n=2000, k=100, s=10000, seed=0)
+        build(model_path, basis_path, n=N_GGN, k=LANCZOS_STEPS, s=SKETCH_SIZE, seed=0, kept=KEPT_DIRECTIONS)
     if not ok or not tau_path.is_file():
         calibrate(model_path, basis_path, tau_path, n=2000, seed=0)
 
@@ -310,13 +313,13 @@ def main() -> None:
                     torch.Generator().manual_seed(25), (21, 22, 23, 24))
 
     # ---------------------------------------------------------------- detectors
-    dense_path = CACHE / f"slu_mot_dense_{sha256_file(args.model)[:12]}_k{basis.hyper['k']}.pt"
+    dense_path = CACHE / f"slu_mot_dense_{sha256_file(args.model)[:12]}_k{basis.hyper['k']}_kept{basis.hyper['k_kept']}.pt"
     if not dense_path.is_file():
         print(f"building the dense (identity-sketch) oracle basis at k={basis.hyper['k']} -> {dense_path}")
         ggn = estimated_inputs(sample_windows(GGN_SUBJECTS, basis.hyper["n_ggn"], basis.hyper["seed"], k_in),
                                basis.hyper["seed"])
         build_basis(rm, batches_of(rm, ggn), k=basis.hyper["k"], s=None, seed=basis.hyper["seed"],
-                    extra={"motion_model_sha256": sha256_file(args.model)}).save(dense_path)
+                    kept=basis.hyper["k_kept"], extra={"motion_model_sha256": sha256_file(args.model)}).save(dense_path)
     dense = SluScorer(rm, SluBasis.load(dense_path))
     sketched = online.scorer
 
@@ -477,7 +480,8 @@ def main() -> None:
     if cov_miss:
         res["set_window_miss_rate_all"] = {**{name: float(m.mean()) for name, m in cov_miss.items()},
                                            "calibration": cov_label}
-    tau_chain = OodThreshold.load(DEFAULT_CHAIN_TAU_PATH) if DEFAULT_CHAIN_TAU_PATH.is_file() else None
+    chain_tau_file = chain_tau_path(args.basis)  # the chain tau of the basis under test (not always the default's)
+    tau_chain = OodThreshold.load(chain_tau_file) if chain_tau_file.is_file() else None
     ci, cs = chain_scores["id"], chain_scores["shuffled"]
     chain_res: dict[str, object] = {
         "what": "SLU_mot on S5 windows rendered by the simulated camera + 2D detector (default noise) + triangulation, "

@@ -294,11 +294,12 @@ def sketched_lanczos(matvec: Callable[[np.ndarray], np.ndarray], p: int, k: int,
     return LanczosResult(alpha, beta, sk, time.perf_counter() - t0)
 
 
-def sketched_basis(res: LanczosResult, keep_frac: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+def sketched_basis(res: LanczosResult, keep_frac: float = 0.9, kept: int | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Ritz pairs of T, then SVD of (S V W) diag(λ) keeping the top ⌊keep_frac k⌋ left vectors.
 
     The SVD merges the duplicated ("ghost") Ritz pairs of un-reorthogonalised Lanczos and drops the
-    noisy tail. Returns U_S [s, k'] (orthonormal) and the singular values [k']."""
+    noisy tail (``kept``, if given, is k' itself). Returns U_S [s, k'] (orthonormal) and the singular values [k']."""
     k = res.alpha.shape[0]
     if k == 1:
         lam, w = res.alpha.copy(), np.ones((1, 1))
@@ -306,7 +307,7 @@ def sketched_basis(res: LanczosResult, keep_frac: float = 0.9) -> tuple[np.ndarr
         lam, w = eigh_tridiagonal(res.alpha, res.beta[: k - 1])
     ritz = res.sketched.T @ w  # [s, k]
     u, sv, _ = np.linalg.svd(ritz * np.abs(lam)[None, :], full_matrices=False)
-    keep = max(1, int(math.floor(keep_frac * k)))
+    keep = min(kept, k) if kept else max(1, int(math.floor(keep_frac * k)))
     return u[:, :keep], sv[:keep]
 
 
@@ -363,8 +364,10 @@ def peak_rss_mb() -> float:
 
 
 def build_basis(model: ReducedModel, batches: Sequence[Batch], *, k: int, s: int | None, seed: int = 0,
-                keep_frac: float = 0.9, progress: bool = True, extra: dict[str, Any] | None = None) -> SluBasis:
-    """Offline: sketched Lanczos on the GGN over ``batches`` (``s=None``: identity sketch, dense)."""
+                keep_frac: float = 0.9, progress: bool = True, extra: dict[str, Any] | None = None,
+                kept: int | None = None) -> SluBasis:
+    """Offline: sketched Lanczos on the GGN over ``batches`` (``s=None``: identity sketch, dense); keeps
+    ``kept`` Ritz directions if given, else ⌊keep_frac k⌋."""
     table = ParamTable.of(model.params)
     p = table.size
     if k < 1 or k > p:
@@ -377,10 +380,11 @@ def build_basis(model: ReducedModel, batches: Sequence[Batch], *, k: int, s: int
         return ggn_vp(model, batches, torch.from_numpy(v)).numpy()
 
     res = sketched_lanczos(matvec, p, k, sketch, seed, progress=progress, desc=f"SLU {model.name} Lanczos")
-    u_s, sv = sketched_basis(res, keep_frac)
+    u_s, sv = sketched_basis(res, keep_frac, kept)
     hyper: dict[str, Any] = {
         "model": model.name, "out_dim": model.out_dim, "p": p, "k": int(res.alpha.shape[0]),
-        "k_kept": int(u_s.shape[1]), "keep_frac": keep_frac, "s": int(sketch.s),
+        "k_kept": int(u_s.shape[1]), "keep_frac": round(int(u_s.shape[1]) / int(res.alpha.shape[0]), 6),
+        "s": int(sketch.s),
         "sketch": "identity" if s is None else "srft", "seed": seed, "n_ggn": n,
         "ggn": "regression (H = I), sum over samples", "param_names": list(table.names),
         "build_seconds": round(res.seconds, 2), "peak_rss_mb_during_build": round(max(peak_rss_mb(), rss0), 1),

@@ -2,7 +2,8 @@
 
 Offline: ``python -m services.motion.slu_motion build`` runs sketched Lanczos on the GGN of the
 reduced motion model over a deterministic training subsample (S1, S6-S9) and caches U_S + sketch
-seeds as ``models/slu_mot.pt`` (+ ``.json`` hyper-parameters); ``... calibrate`` sets tau_mot as the
+seeds as ``models/slu_mot.pt`` (+ ``.json`` hyper-parameters; ``--k`` Lanczos steps, ``--kept`` top
+directions kept: ``--k 500 --kept 90`` made the optional, better-converged ``models/slu_mot_l500.pt``); ``... calibrate`` sets tau_mot as the
 conformal (1 - eps_OOD) quantile on held-out S11 windows (``models/slu_mot_tau.json``).
 Inputs of both are the deployment-protocol windows (world frame, z up, 13 joints) passed through
 the training's simulated triangulation (``simulate_estimated_inputs``), i.e. what f_mot sees live.
@@ -49,6 +50,14 @@ GGN_SUBJECTS = ("S1", "S6", "S7", "S8", "S9")
 CAL_SUBJECTS = ("S11",)
 TEST_SUBJECTS = ("S5",)
 EPS_OOD = 0.05
+# Basis hyper-parameters of the shipped slu_mot.pt (the CLI's and bench_ood's defaults). The online cost grows
+# with the kept directions (p x kept per window), not with the Lanczos steps; more steps than kept directions
+# converge the kept Ritz vectors better (plain Lanczos without re-orthogonalisation converges them slowly):
+# slu_mot_l500.pt is 500 steps / 90 kept (models/README.md, SLU_mot).
+LANCZOS_STEPS = 100
+KEPT_DIRECTIONS = 90
+SKETCH_SIZE = 10000
+N_GGN = 2000
 
 
 # --------------------------------------------------------------------------- data
@@ -93,7 +102,7 @@ def basis_id(basis_path: Path) -> str:
 
 # --------------------------------------------------------------------------- offline build
 def build(model_path: Path, out: Path, n: int, k: int, s: int | None, seed: int,
-          data_dir: str | None = None, progress: bool = True) -> SluBasis:
+          data_dir: str | None = None, progress: bool = True, kept: int | None = None) -> SluBasis:
     core = load_model(model_path)
     rm = MotionReducedModel(core)
     obs = sample_windows(GGN_SUBJECTS, n, seed, core.cfg.k_in, data_dir)
@@ -105,7 +114,7 @@ def build(model_path: Path, out: Path, n: int, k: int, s: int | None, seed: int,
         "reduced_joints": list(rm.joints), "reduced_step": rm.step,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    basis = build_basis(rm, batches, k=k, s=s, seed=seed, progress=progress, extra=extra)
+    basis = build_basis(rm, batches, k=k, s=s, seed=seed, kept=kept, progress=progress, extra=extra)
     basis.save(out)
     if out.parent.resolve() == MODELS_DIR.resolve():
         update_manifest([p for p in (out, out.with_suffix(".json")) if p.is_file()])
@@ -114,7 +123,7 @@ def build(model_path: Path, out: Path, n: int, k: int, s: int | None, seed: int,
 
 def calibrate(model_path: Path, basis_path: Path, out: Path, n: int, seed: int,
               data_dir: str | None = None, eps: float = EPS_OOD) -> OodThreshold:
-    scorer = build_slu_scorer(model_path, basis_path)
+    scorer = build_slu_scorer(model_path, basis_path, with_tau=False)
     obs = sample_windows(CAL_SUBJECTS, n, seed + 7, scorer.core.cfg.k_in, data_dir)
     scores = scorer.scorer.score(*estimated_inputs(obs, seed + 7))
     thr = calibrate_threshold(scores, eps, scorer_id=basis_id(basis_path),
@@ -149,14 +158,18 @@ class MotionSluScorer:
 
 def build_slu_scorer(model_path: str | os.PathLike[str] | None = None,
                      artefact_path: str | os.PathLike[str] | None = None,
-                     tau_path: str | os.PathLike[str] | None = None) -> MotionSluScorer:
-    """The online SLU_mot callable; checks that the basis was built for this motion model."""
+                     tau_path: str | os.PathLike[str] | None = None, with_tau: bool = True) -> MotionSluScorer:
+    """The online SLU_mot callable; checks that the basis was built for this motion model.
+
+    ``with_tau=False`` ignores any tau artefact (calibrate: a rebuilt basis leaves the old tau stale)."""
     mp = Path(model_path or DEFAULT_MODEL_PATH)
     ap = Path(artefact_path or DEFAULT_BASIS_PATH)
     basis = SluBasis.load(ap)
     want = basis.hyper.get("motion_model_sha256")
     if want and want != sha256_file(mp):
         raise ValueError(f"SLU basis {ap} was built for another motion model than {mp}; rebuild it")
+    if not with_tau:
+        return MotionSluScorer(load_model(mp), basis, None)
     tp = Path(tau_path) if tau_path else ap.with_name(ap.stem + "_tau.json")
     if tau_path and not tp.is_file():
         raise FileNotFoundError(f"tau_mot artefact {tp} does not exist")
@@ -192,9 +205,11 @@ def main() -> None:
     ap.add_argument("what", choices=["build", "calibrate", "all"])
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL_PATH)
     ap.add_argument("--out", type=Path, default=DEFAULT_BASIS_PATH)
-    ap.add_argument("--n", type=int, default=2000, help="GGN training subsample (windows)")
-    ap.add_argument("--k", type=int, default=100, help="Lanczos iterations")
-    ap.add_argument("--s", type=int, default=10000, help="sketch size (0: identity sketch, dense)")
+    ap.add_argument("--n", type=int, default=N_GGN, help="GGN training subsample (windows)")
+    ap.add_argument("--k", type=int, default=LANCZOS_STEPS, help="Lanczos iterations")
+    ap.add_argument("--kept", type=int, default=KEPT_DIRECTIONS,
+                    help="Ritz directions kept (the top ones; 0: 0.9 k, the SLU paper's rule)")
+    ap.add_argument("--s", type=int, default=SKETCH_SIZE, help="sketch size (0: identity sketch, dense)")
     ap.add_argument("--n-cal", type=int, default=2000, help="S11 calibration windows")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data-dir", default=None)
@@ -202,7 +217,7 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(int(os.environ.get("HRC_TORCH_THREADS", "1")))
     if args.what in ("build", "all"):
-        build(args.model, args.out, args.n, args.k, args.s or None, args.seed, args.data_dir)
+        build(args.model, args.out, args.n, args.k, args.s or None, args.seed, args.data_dir, kept=args.kept or None)
     if args.what in ("calibrate", "all"):
         tau = calibrate(args.model, args.out, args.out.with_name(args.out.stem + "_tau.json"), args.n_cal,
                         args.seed, args.data_dir)

@@ -322,3 +322,53 @@ def test_service_slu_model_picks_the_linearised_network(tmp_path) -> None:  # ty
         slu_from_settings(MotionSettings(**sentinel_settings, slu_tau=str(tmp_path / "other_tau.json")))
     with pytest.raises(FileNotFoundError):
         slu_from_settings(MotionSettings(**sentinel_settings, slu_tau=str(tmp_path / "missing.json")))
+
+
+def test_kept_directions_are_exact_and_the_best_converged() -> None:
+    """``kept`` keeps exactly that many directions (⌊keep_frac k⌋ rounds 15/22 * 22 down to 14), and the top
+    directions of a longer Lanczos run span the top eigenspace better than 0.9 k of a short one."""
+    model = reduction(mlp(3, 12, 2, 5), 2)
+    x = torch.randn(300, 3, dtype=torch.float64)
+    assert math.floor((15 / 22) * 22) == 14  # the float rounding the explicit count avoids
+    basis = build_basis(model, [(x,)], k=22, s=None, seed=0, kept=15, progress=False)
+    assert basis.u_s.shape[1] == 15 and basis.hyper["k_kept"] == 15
+    g = dense_ggn(model, x)
+    top = torch.linalg.eigh(g)[1][:, -9:].numpy()
+
+    def captured(u: np.ndarray) -> float:  # mean squared cosine between span(u) and the top-9 eigenspace
+        q, _ = np.linalg.qr(u)
+        return float(np.square(top.T @ q).sum() / top.shape[1])
+
+    short = build_basis(model, [(x,)], k=10, s=None, seed=0, progress=False)  # 9 kept of 10 steps
+    long = build_basis(model, [(x,)], k=60, s=None, seed=0, kept=9, progress=False)
+    assert short.u_s.shape[1] == long.u_s.shape[1] == 9
+    assert captured(long.u_s) > captured(short.u_s)
+    assert captured(long.u_s) > 0.99
+
+
+def test_calibrate_after_a_rebuild_ignores_the_stale_tau(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A rebuilt basis leaves the old tau artefact naming the old basis: the online loader refuses it, and
+    ``calibrate`` (slu_motion all) must not load it, only replace it."""
+    from services.motion import slu_motion
+    from services.motion.ood_threshold import OodThreshold, calibrate_threshold
+    from services.motion.slu import sha256_file
+
+    core = _core(7)
+    model_path = tmp_path / "m.pt"
+    torch.save({"model": core.state_dict(), "model_config": core.cfg.model_dump()}, model_path)
+    rm = MotionReducedModel(core)
+    basis = build_basis(rm, [rm.prepare(*_windows(20, 8))], k=5, s=600, seed=0, progress=False,
+                        extra={"motion_model_sha256": sha256_file(model_path)})
+    basis_path = tmp_path / "b.pt"
+    basis.save(basis_path)
+    tau_path = tmp_path / "b_tau.json"
+    stale = calibrate_threshold(np.linspace(0, 1, 40), 0.05, scorer_id="b.pt:0000000000000000", calibration="old")
+    stale.save(tau_path)
+    with pytest.raises(ValueError, match="recalibrate"):
+        slu_motion.build_slu_scorer(model_path, basis_path)
+    assert slu_motion.build_slu_scorer(model_path, basis_path, with_tau=False).tau is None
+    monkeypatch.setattr(slu_motion, "sample_windows", lambda subjects, n, seed, length, data_dir=None:
+                        _windows(n, seed)[0].numpy())
+    thr = slu_motion.calibrate(model_path, basis_path, tau_path, n=30, seed=0)
+    assert OodThreshold.load(tau_path) == thr and thr.scorer_id == slu_motion.basis_id(basis_path)
+    assert slu_motion.build_slu_scorer(model_path, basis_path).tau == thr
