@@ -50,7 +50,7 @@ from services.motion.chain_calibration import (
     SimulatedChain,
     decoded_poses,
 )
-from services.motion.config import DEFAULT_CALIBRATION, MotionSettings, chain_tau_path
+from services.motion.config import DEFAULT_CALIBRATION, MotionSettings, basis_tau_path, chain_tau_path
 from services.motion.conformal import (
     CalibrationArtefact,
     CalibrationError,
@@ -76,6 +76,7 @@ from services.motion.slu_motion import (
     GGN_SUBJECTS,
     KEPT_DIRECTIONS,
     LANCZOS_STEPS,
+    N_CAL,
     N_GGN,
     SENTINEL_BASIS_PATH,
     SENTINEL_MODEL_PATH,
@@ -221,12 +222,12 @@ def ensure_artefacts(model_path: Path, basis_path: Path, rebuild: bool) -> None:
     if ok:
         meta = SluBasis.load(basis_path).hyper
         ok = meta.get("motion_model_sha256") == sha256_file(model_path)
-    tau_path = basis_path.with_name(basis_path.stem + "_tau.json")
+    tau_file = basis_tau_path(basis_path)
     if not ok:
         print(f"building SLU_mot basis {basis_path} for {model_path} (offline, once)")
         build(model_path, basis_path, n=N_GGN, k=LANCZOS_STEPS, s=SKETCH_SIZE, seed=0, kept=KEPT_DIRECTIONS)
-    if not ok or not tau_path.is_file():
-        calibrate(model_path, basis_path, tau_path, n=2000, seed=0)
+    if not ok or not tau_file.is_file():
+        calibrate(model_path, basis_path, tau_file, n=N_CAL, seed=0)
 
 
 def latency_ms(fn: Callable[[np.ndarray, np.ndarray], float], poses: np.ndarray, covs: np.ndarray) -> dict[str, float]:
@@ -275,7 +276,7 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=Path(os.environ.get("HRC_MOTION_MODEL") or DEFAULT_MODEL_PATH))
     ap.add_argument("--basis", type=Path, default=DEFAULT_BASIS_PATH)
     ap.add_argument("--n-test", type=int, default=1000, help="S5 windows per set (seeded subsample)")
-    ap.add_argument("--n-cal", type=int, default=2000, help="S11 calibration windows")
+    ap.add_argument("--n-cal", type=int, default=N_CAL, help="S11 calibration windows")
     ap.add_argument("--rebuild", action="store_true")
     ap.add_argument("--sentinel-model", type=Path, default=SENTINEL_MODEL_PATH,
                     help="GT-trained twin of f_mot for the slu_sentinel row (skipped if the file is absent)")

@@ -3,8 +3,9 @@
 Offline: ``python -m services.motion.slu_motion build`` runs sketched Lanczos on the GGN of the
 reduced motion model over a deterministic training subsample (S1, S6-S9) and caches U_S + sketch
 seeds as ``models/slu_mot.pt`` (+ ``.json`` hyper-parameters; ``--k`` Lanczos steps, ``--kept`` top
-directions kept: ``--k 500 --kept 90`` made the optional, better-converged ``models/slu_mot_l500.pt``); ``... calibrate`` sets tau_mot as the
-conformal (1 - eps_OOD) quantile on held-out S11 windows (``models/slu_mot_tau.json``).
+directions kept: ``--k 500 --kept 90`` made the optional, better-converged ``models/slu_mot_l500.pt``);
+``... calibrate`` sets tau_mot as the conformal (1 - eps_OOD) quantile on held-out S11 windows
+(``models/slu_mot_tau.json``).
 Inputs of both are the deployment-protocol windows (world frame, z up, 13 joints) passed through
 the training's simulated triangulation (``simulate_estimated_inputs``), i.e. what f_mot sees live.
 
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.motion.config import DEFAULT_SLU_BASIS
+from services.motion.config import DEFAULT_SLU_BASIS, basis_tau_path
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, MODELS_DIR, load_model
 from services.motion.model import DCTFormer
 from services.motion.ood_threshold import OodThreshold, calibrate_threshold
@@ -58,6 +59,7 @@ LANCZOS_STEPS = 100
 KEPT_DIRECTIONS = 90
 SKETCH_SIZE = 10000
 N_GGN = 2000
+N_CAL = 2000  # S11 windows for tau_mot
 
 
 # --------------------------------------------------------------------------- data
@@ -170,7 +172,7 @@ def build_slu_scorer(model_path: str | os.PathLike[str] | None = None,
         raise ValueError(f"SLU basis {ap} was built for another motion model than {mp}; rebuild it")
     if not with_tau:
         return MotionSluScorer(load_model(mp), basis, None)
-    tp = Path(tau_path) if tau_path else ap.with_name(ap.stem + "_tau.json")
+    tp = Path(tau_path) if tau_path else basis_tau_path(ap)
     if tau_path and not tp.is_file():
         raise FileNotFoundError(f"tau_mot artefact {tp} does not exist")
     tau = OodThreshold.load(tp) if tp.is_file() else None
@@ -210,7 +212,7 @@ def main() -> None:
     ap.add_argument("--kept", type=int, default=KEPT_DIRECTIONS,
                     help="Ritz directions kept (the top ones; 0: 0.9 k, the SLU paper's rule)")
     ap.add_argument("--s", type=int, default=SKETCH_SIZE, help="sketch size (0: identity sketch, dense)")
-    ap.add_argument("--n-cal", type=int, default=2000, help="S11 calibration windows")
+    ap.add_argument("--n-cal", type=int, default=N_CAL, help="S11 calibration windows")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data-dir", default=None)
     args = ap.parse_args()
@@ -219,7 +221,7 @@ def main() -> None:
     if args.what in ("build", "all"):
         build(args.model, args.out, args.n, args.k, args.s or None, args.seed, args.data_dir, kept=args.kept or None)
     if args.what in ("calibrate", "all"):
-        tau = calibrate(args.model, args.out, args.out.with_name(args.out.stem + "_tau.json"), args.n_cal,
+        tau = calibrate(args.model, args.out, basis_tau_path(args.out), args.n_cal,
                         args.seed, args.data_dir)
         log.info("tau_mot = %.6g (eps_OOD = %.2f, n = %d)", tau.tau, tau.eps_ood, tau.n_cal)
 
