@@ -118,6 +118,8 @@ services:
     environment:
       <<: *env
       HRC_ZENOH_USER: shield
+      # The robot base's pose in the calibration's world frame, 'x y z roll pitch yaw' (m, rad).
+      HRC_SHIELD_ROBOT_BASE: ${HRC_SHIELD_ROBOT_BASE:-0 0 0 0 0 0}
 
   # Live viewer (optional): `docker compose --profile viewer up`, then open ws://<host>:8765 in
   # Foxglove. Record the raw wire instead with `command: ["python", "-m", "services.viewer", "record",

@@ -353,7 +353,7 @@ class ShieldStatus(Stamped):
     data_age_s: float | None  # now - capture stamp of the occupancy used; None when none
     min_separation_m: float | None  # set-based margin (min distance robot capsules - human sets)
     sp_iso_m: float | None = None  # ISO/TS 15066 protective separation distance S_p
-    link_a: F64  # [L, 3] robot capsule segment starts
+    link_a: F64  # [L, 3] robot capsule segment starts (world frame)
     link_b: F64  # [L, 3]
     link_r: F64  # [L]
     cycle_ms_p50: float

@@ -7,13 +7,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.shield.base_frame import IDENTITY_SPEC, BasePose, parse_base_pose
 from shared.config import CsvList
 from shared.reachability import DEPLOYMENT_SPEED
 
-# Phase-1 robot workspace (world = robot base frame, z up): a column over the base and the
+# Phase-1 robot workspace (robot base frame, z up): a column over the base and the
 # pick-and-place region in front of it, each "ax ay az bx by bz r" in metres. Covers a Panda's
 # reachable volume along its usual table task; configure the real cell's envelope instead.
 DEFAULT_WORKSPACE = ["0 0 0 0 0 0.9 0.25", "0.45 -0.35 0.25 0.45 0.35 0.25 0.25"]
@@ -25,6 +26,9 @@ class ShieldSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="HRC_SHIELD_", extra="ignore")
 
     robot: str = Field("panda", description="robot id in hrc/shield/<robot>/...")
+    robot_base: str = Field(IDENTITY_SPEC, description="the robot base's pose in the world (calibration) frame, "
+                            "'x y z roll pitch yaw' (m, rad; URDF origin: R = Rz(yaw) Ry(pitch) Rx(roll)); the "
+                            "default puts the base at the world origin, axes aligned")
     cycle_s: float = Field(0.010, gt=0.0, le=0.1, description="shield cycle period (s)")
     v_human: float = Field(DEPLOYMENT_SPEED, gt=0.0, description="human speed bound (m/s) for set growth")
     max_data_age_s: float = Field(0.2, gt=0.0, description="occupancy older than this (capture stamp) is stale")
@@ -44,7 +48,7 @@ class ShieldSettings(BaseSettings):
         "panda", description="panda: simulated Franka Panda + failsafe verification (issue 7); "
         "workspace: static capsule envelope + SSM clearance (foundation)")
     workspace: CsvList = Field(default_factory=lambda: list(DEFAULT_WORKSPACE),
-                               description="capsules 'ax ay az bx by bz r' (m, world), comma-separated")
+                               description="capsules 'ax ay az bx by bz r' (m, robot base frame), comma-separated")
     # Failsafe verification (robot_model=panda), docs/notes/shield.md §3.
     interval_s: float = Field(0.02, gt=0.0, description="verification interval (s)")
     speed_levels: CsvList = Field(default_factory=lambda: ["1", "0.75", "0.5", "0.25", "0"],
@@ -66,6 +70,12 @@ class ShieldSettings(BaseSettings):
     sp_sensing_uncertainty_m: float = Field(0.05, ge=0.0, description="Z_d: sensing uncertainty (m)")
     sp_robot_uncertainty_m: float = Field(0.02, ge=0.0, description="Z_r: robot position uncertainty (m)")
 
+    @field_validator("robot_base")
+    @classmethod
+    def _base_pose(cls, v: str) -> str:
+        parse_base_pose(v)  # refuse a malformed pose at start-up, with the expected form
+        return v
+
     @model_validator(mode="after")
     def _check(self) -> "ShieldSettings":
         if self.slow_distance_m < self.stop_distance_m:
@@ -78,6 +88,10 @@ class ShieldSettings(BaseSettings):
         if self.command_validity_s < self.cycle_s:
             raise ValueError(f"command_validity_s={self.command_validity_s} shorter than cycle_s={self.cycle_s}")
         return self
+
+    def base_pose(self) -> BasePose:
+        """The parsed ``robot_base`` (cached per value)."""
+        return parse_base_pose(self.robot_base)
 
     def levels(self) -> tuple[float, ...]:
         try:

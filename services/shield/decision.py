@@ -1,7 +1,8 @@
 """The speed-and-separation decision of one cycle (pure: no Zenoh, no clock; tests call it directly).
 
 Per person: the occupancy is checked for trust first (rejected newest message, future stamp,
-watchdog, stale, OOD without fallback sets), then the set-based clearance is computed over the window
+watchdog, stale, OOD without fallback sets), then the set-based clearance (robot base frame: the sets are
+moved there from the world, ``robot_base``) is computed over the window
 [age, age + T_r + T_s] after the capture stamp: if the shield commands STOP now, the robot is at
 rest T_r + T_s later, so the person's reachable set over that whole window must miss the robot.
 clearance <= stop_distance -> STOP, <= slow_distance -> SLOW, else CONTINUE. OOD / fallback sets are
@@ -75,7 +76,7 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
     silent = now_mono - rec.t_rx_mono
     if silent > cfg.watchdog_s:
         return Verdict("STOP", "watchdog", f"no occupancy for {silent:.3f} s > {cfg.watchdog_s} s", **base)
-    h = HumanSet.from_occupancy(occ)
+    h = HumanSet.from_occupancy(occ, cfg.base_pose())
     if age > cfg.max_data_age_s or age > h.horizon_s:
         return Verdict("STOP", "stale", f"data age {age:.3f} s > {min(cfg.max_data_age_s, h.horizon_s):.3f} s", **base)
     if INPUT_MISSING in occ.flags:
@@ -155,7 +156,7 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
         if t.data_age_s is not None:
             ages.append(t.data_age_s)
         if cfg.degraded_policy == "worst_case" and t.reason in WORST_CASE_REASONS and s.rec is not None:
-            h = HumanSet.from_occupancy(s.rec.msg).worst_case()
+            h = HumanSet.from_occupancy(s.rec.msg, cfg.base_pose()).worst_case()
             trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
     summary: dict[str, Any] = dict(data_age_s=max(ages) if ages else None,
                                    data_stamp=min((t.data_stamp for t in trusted), default=0.0))

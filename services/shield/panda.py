@@ -105,7 +105,7 @@ def forward_kinematics(q: np.ndarray) -> np.ndarray:
 
 
 def chain_points(q: np.ndarray) -> np.ndarray:
-    """Origins of the chain frames [N, 10, 3] (m, robot base = world frame)."""
+    """Origins of the chain frames [N, 10, 3] (m, robot base frame)."""
     return _chain(q, rotations=False)[0]
 
 

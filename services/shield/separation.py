@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.shield.base_frame import BasePose
 from services.shield.workspace import RobotCapsules
 from shared.capsules import pairwise_capsule_clearance
 from shared.messages import Occupancy
@@ -22,7 +23,7 @@ from shared.reachability import interval_cover
 @dataclass(frozen=True)
 class HumanSet:
     """Arrays of one Occupancy message, arranged for the check: per step s and part p the capsule
-    segment ``seg[s, p] = (a, b)`` [S, P, 2, 3] and radius ``radii[s, p]`` [S, P]."""
+    segment ``seg[s, p] = (a, b)`` [S, P, 2, 3] (m, robot base frame) and radius ``radii[s, p]`` [S, P]."""
 
     human: str
     stamp: float
@@ -34,9 +35,12 @@ class HumanSet:
     v_max: float  # the producer's growth speed
 
     @classmethod
-    def from_occupancy(cls, occ: Occupancy) -> "HumanSet":
+    def from_occupancy(cls, occ: Occupancy, base: BasePose | None = None) -> "HumanSet":
+        """The message's world-frame sets moved into the robot base frame of ``base`` (None: the base is the
+        world); radii are unchanged by the rigid motion."""
         pj = occ.part_joints
-        seg = np.stack([occ.centers[:, pj[:, 0]], occ.centers[:, pj[:, 1]]], axis=2)
+        centers = occ.centers if base is None else base.to_base(occ.centers)
+        seg = np.stack([centers[:, pj[:, 0]], centers[:, pj[:, 1]]], axis=2)
         return cls(occ.human, occ.stamp, occ.t_offsets, seg, occ.part_radii, occ.valid, list(occ.parts), occ.v_max)
 
     def worst_case(self) -> "HumanSet":

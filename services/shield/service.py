@@ -114,10 +114,11 @@ def make_status(cfg: ShieldSettings, seq: int, now: float, tick: Tick, timer: Cy
                 counters: dict[str, int], humans: list[str], sp: float,
                 flags: list[str] | None = None) -> ShieldStatus:
     p50, p99 = timer.percentiles_ms()
-    v, robot = tick.verdict, tick.capsules
-    return ShieldStatus(
+    v, robot, base = tick.verdict, tick.capsules, cfg.base_pose()
+    return ShieldStatus(  # link capsules in the world frame, like the occupancy the viewers draw beside them
         seq=seq, stamp=now, robot=cfg.robot, state=v.state, reason=v.text, data_age_s=v.data_age_s,
-        min_separation_m=v.clearance_m, sp_iso_m=sp if tick.sp_m is None else tick.sp_m, link_a=robot.a, link_b=robot.b, link_r=robot.r,
+        min_separation_m=v.clearance_m, sp_iso_m=sp if tick.sp_m is None else tick.sp_m,
+        link_a=base.to_world(robot.a), link_b=base.to_world(robot.b), link_r=robot.r,
         cycle_ms_p50=p50, cycle_ms_p99=p99, counters=counters, humans=humans, flags=flags or [])
 
 
@@ -132,8 +133,8 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
     pub_status = safety_publisher(ctx.session, keys.shield_status(cfg.robot))
     timer = CycleTimer(cfg.cycle_s)
     ctx.ready()
-    log.info("shield %s: model %s, cycle %.1f ms, v_human %.2f m/s, T_r+T_s %.3f s, S_p %.3f m, policy %s",
-             cfg.robot, cfg.robot_model, cfg.cycle_s * 1e3, cfg.v_human,
+    log.info("shield %s: model %s, base at '%s' (world), cycle %.1f ms, v_human %.2f m/s, T_r+T_s %.3f s, "
+             "S_p %.3f m, policy %s", cfg.robot, cfg.robot_model, cfg.robot_base, cfg.cycle_s * 1e3, cfg.v_human,
              cfg.reaction_time_s + cfg.stopping_time_s, sp, cfg.degraded_policy)
     t0 = time.monotonic()
     n = n_prev = 0

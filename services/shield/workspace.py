@@ -1,4 +1,4 @@
-"""Robot geometry as capsules in the world frame (phase 1: the static workspace envelope).
+"""Robot geometry as capsules in the robot base frame (phase 1: the static workspace envelope).
 
 A static envelope that contains every configuration the robot can take during its task is a sound
 robot set for every time interval, so the separation check needs no kinematics. The kinematic model
@@ -13,7 +13,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class RobotCapsules:
-    """L capsules: segment starts ``a`` [L, 3], ends ``b`` [L, 3] (m, world), radii ``r`` [L] (m)."""
+    """L capsules: segment starts ``a`` [L, 3], ends ``b`` [L, 3] (m, robot base frame), radii ``r`` [L] (m)."""
 
     a: np.ndarray
     b: np.ndarray

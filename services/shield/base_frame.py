@@ -1,0 +1,71 @@
+"""Where the robot stands in the world frame: the shield checks separation in the robot's base frame.
+
+Why: the world frame of the wire (docs/wire.md) is whatever the camera calibration made it (a board on the
+table, a camera), while the robot's kinematics, its workspace envelope and its path are expressed in its base
+frame, and a cell may hold several robots, each with its own shield. Each person's sets are moved into the
+base frame once per message (a rigid motion keeps every radius); the robot's capsules go back to the world
+frame for the status, so viewers draw robot and people in one frame.
+
+The pose follows the URDF ``<origin xyz rpy>`` convention: the base origin at (x, y, z) in the world (m) and
+R_world_base = Rz(yaw) Ry(pitch) Rx(roll) (rad, fixed axes)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+IDENTITY_SPEC = "0 0 0 0 0 0"
+
+
+@dataclass(frozen=True)
+class BasePose:
+    """The robot base in the world: ``rotation`` R_world_base [3, 3], ``origin`` [3] (m, world)."""
+
+    rotation: np.ndarray
+    origin: np.ndarray
+
+    @property
+    def is_identity(self) -> bool:
+        return bool(np.array_equal(self.rotation, np.eye(3)) and not self.origin.any())
+
+    def to_base(self, points_world: np.ndarray) -> np.ndarray:
+        """World points [..., 3] -> base frame: R^T (p - origin)."""
+        if self.is_identity:
+            return points_world
+        return (points_world - self.origin) @ self.rotation
+
+    def to_world(self, points_base: np.ndarray) -> np.ndarray:
+        """Base-frame points [..., 3] -> world: R p + origin."""
+        if self.is_identity:
+            return points_base
+        return points_base @ self.rotation.T + self.origin
+
+
+def rotation_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Rz(yaw) Ry(pitch) Rx(roll) (URDF / ROS fixed-axis roll-pitch-yaw)."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+@lru_cache(maxsize=8)
+def parse_base_pose(spec: str) -> BasePose:
+    """``'x y z roll pitch yaw'`` (m, rad) -> BasePose; refuses anything else with the expected form."""
+    form = "'x y z roll pitch yaw' (m, rad: the base's URDF origin in the world frame)"
+    try:
+        vals = [float(v) for v in spec.replace(",", " ").split()]
+    except ValueError:
+        raise ValueError(f"robot base pose {spec!r} is not 6 numbers {form}") from None
+    if len(vals) != 6:
+        raise ValueError(f"robot base pose {spec!r} has {len(vals)} numbers, expected 6 {form}")
+    if not np.isfinite(vals).all():
+        raise ValueError(f"robot base pose {spec!r} must be finite")
+    rot = rotation_rpy(*vals[3:])
+    rot.setflags(write=False)
+    origin = np.array(vals[:3])
+    origin.setflags(write=False)
+    return BasePose(rot, origin)
