@@ -3,8 +3,9 @@
 Order: pair the views' people (association.py: epipolar consistency, with the tracks' predictions
 breaking ghost ambiguities), triangulate each pair (stereo_pose.py), assign the 3D people to tracks
 (tracking.py). A live track nobody was assigned to gets an OOD ``missing_person`` pose under its id
-until it expires, so the motion service keeps growing its ISO set from the last valid pose; a person
-seen in one view only is, for now, such a missing person (one view cannot give 3D).
+until it expires, so the motion service keeps growing its ISO set from the last valid pose. A person
+seen in one view only is such a missing person (one view cannot give 3D), but its viewing ray keeps the
+nearest track alive for as long as the view sees it (single_view.py), so its occupancy key is not deleted.
 """
 from __future__ import annotations
 
@@ -13,9 +14,10 @@ import logging
 from services.pose2d.association import CrossViewAssociator, mirrored
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import Detection2D, StereoInput
+from services.pose2d.single_view import ViewRay, viewing_ray
 from services.pose2d.stereo_pose import StereoPoseEstimator
 from services.pose2d.tracking import Observation, PersonTracker, centroid
-from shared.messages import Calibration, Pose3D
+from shared.messages import Calibration, CameraModel, Pose3D
 from shared.metrics import Counters
 
 UNASSIGNED = "_unassigned"  # placeholder id of a pose before the tracker names it (never published)
@@ -50,7 +52,10 @@ class MultiPersonEstimator:
             pose = self.stereo.estimate_pair(tick, v1[p.i1], d2, UNASSIGNED, source, extra)
             poses.append(pose)
             obs.append(Observation(centroid(pose.joints) if pose.joints is not None else None))
-        step = self.tracker.step(tick.stamp, obs)
+        rays = self._rays(v1, un1, self.stereo.cam1) + self._rays(v2, un2, self.stereo.cam2)
+        step = self.tracker.step(tick.stamp, obs, rays)
+        if step.single_view:
+            self.counters.inc("tracking.single_view", len(step.single_view))
         for tid in step.started:
             self.counters.inc("tracking.started")
             self.log.info("track %s started at seq=%d", tid, tick.seq)
@@ -64,6 +69,10 @@ class MultiPersonEstimator:
                 continue
             out.append(pose.model_copy(update={"human": tid}))
         for tid in step.missing:
-            out.append(self.stereo.ood_pose(tick, tid, source, "missing_person", None,
-                                            detail=f"track {tid} not seen in both views"))
+            where = "seen in one view only" if tid in step.single_view else "not seen in both views"
+            out.append(self.stereo.ood_pose(tick, tid, source, "missing_person", None, detail=f"track {tid} {where}"))
         return sorted(out, key=lambda p: p.human)
+
+    def _rays(self, view: list[Detection2D], unpaired: list[int], cam: CameraModel) -> list[ViewRay]:
+        rays = [viewing_ray(cam, view[i], self.s.min_confidence) for i in unpaired]
+        return [r for r in rays if r is not None]
