@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
@@ -85,9 +86,21 @@ def make_detector(settings: Pose2DSettings, calib: Calibration, log: logging.Log
 
 def initial_uncertainty(settings: Pose2DSettings, source: str, log: logging.Logger) -> CrossViewModel | UncertaintyModel:
     """The cross-view model triangulation starts with: the artefact (checked against the backend), or
-    the fixed correlations (also the start of online calibration)."""
-    if settings.cross_view != "artefact":
+    the fixed correlations. Online calibration (``calibrate``) starts from the artefact when one exists for
+    this backend, because until its ``calibrate_frames`` frames are in, the raw detector sigma would make
+    valid poses over-confident (3D coverage ~79 % instead of ~94 % on the simulator, docs/pose2d.md)."""
+    if settings.cross_view == "fixed":
         return CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
+    if settings.cross_view == "calibrate":
+        path = Path(settings.uncertainty_path)
+        model = load_uncertainty(path) if path.is_file() else None
+        if model is None or model.detector_source != source:
+            log.warning("cross-view calibration: no uncertainty artefact for detector %r at %s, so the first %d "
+                        "frames use the raw detector sigma", source, path, settings.calibrate_frames)
+            return CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
+        log.info("cross-view calibration starts from the artefact %s (sigma scale %s) until %d frames are in",
+                 path, model.summary(), settings.calibrate_frames)
+        return model
     model = load_uncertainty(settings.uncertainty_path)
     if model.detector_source != source:
         raise ValueError(f"uncertainty artefact {settings.uncertainty_path} was calibrated for detector "

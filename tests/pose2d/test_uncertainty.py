@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from services.pose2d.config import Pose2DSettings
+from services.pose2d.cross_view import CrossViewModel
 from services.pose2d.service import initial_uncertainty
 from services.pose2d.uncertainty import (
     UncertaintyModel,
@@ -80,3 +81,20 @@ def test_shipped_artefact_loads_and_says_simulated():
     assert m.detector_source == "simulated" and "SIMULATED" in m.description
     cov = m.extra["heldout_coverage_95"]
     assert abs(cov["calibrated"]["coverage3d"] - 0.95) <= 0.02 and cov["raw"]["coverage3d"] < 0.9
+
+
+def test_online_calibration_starts_from_the_artefact_not_the_raw_sigma(tmp_path, sets, caplog):
+    """Until calibrate_frames frames are in, valid poses use the artefact's scales when one exists for the
+    backend; without one, the raw sigma with a warning."""
+    _, _, cal, _ = sets
+    model = estimate_uncertainty(residual_rows(cal), "simulated", description="test")
+    path = tmp_path / "u.json"
+    save_uncertainty(path, model)
+    got = initial_uncertainty(Pose2DSettings(cross_view="calibrate", uncertainty_path=str(path)), "simulated", LOG)
+    assert isinstance(got, UncertaintyModel) and np.allclose(got.scale, model.scale)
+    with caplog.at_level("WARNING"):
+        raw = initial_uncertainty(Pose2DSettings(cross_view="calibrate", uncertainty_path=str(tmp_path / "no.json")),
+                                  "simulated", LOG)
+    assert isinstance(raw, CrossViewModel) and "raw detector sigma" in caplog.text
+    other = initial_uncertainty(Pose2DSettings(cross_view="calibrate", uncertainty_path=str(path)), "other", LOG)
+    assert isinstance(other, CrossViewModel)  # an artefact of another detector is not used
