@@ -5,6 +5,12 @@ import hashlib
 from pathlib import Path
 
 
+def basis_tau_path(basis: str | Path) -> Path:
+    """The OOD threshold artefact of an SLU basis, ``<basis stem>_tau.json`` beside it (SLU_mot and SLU_2D)."""
+    basis = Path(basis)
+    return basis.with_name(basis.stem + "_tau.json")
+
+
 def file_sha256(path: str | Path) -> str:
     """sha256 of a file's bytes (hex), read in 1 MiB chunks."""
     h = hashlib.sha256()

@@ -51,6 +51,7 @@ from tqdm import tqdm
 
 from services.motion.ood_threshold import OodThreshold, calibrate_threshold
 from services.motion.slu import Batch, ParamTable, SluBasis, SluScorer, build_basis, sha256_file
+from shared.artefacts import basis_tau_path
 
 log = logging.getLogger(__name__)
 
@@ -61,12 +62,6 @@ MODEL_NAME = "yolo26_pose_head"
 EPS_OOD = 0.05
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
 FINGERPRINT_RTOL = 1e-4
-
-
-def tau_path_for(basis_path: str | os.PathLike[str]) -> Path:
-    """The tau artefact that belongs to a basis (same convention as SLU_mot: ``<stem>_tau.json``)."""
-    p = Path(basis_path)
-    return p.with_name(p.stem + "_tau.json")
 
 
 def _live_branch(head: nn.Module) -> tuple[nn.ModuleList, nn.ModuleList, str]:
@@ -262,7 +257,7 @@ class Slu2dScorer:
             raise ValueError(f"SLU_2D basis {bp} was built at imgsz={h.get('imgsz')}, the detector runs {imgsz}")
         if nms_free is not None and h.get("nms_free") not in (None, nms_free):
             raise ValueError(f"SLU_2D basis {bp} was built with nms_free={h.get('nms_free')}, the detector uses {nms_free}")
-        tp = tau_path_for(bp)
+        tp = basis_tau_path(bp)
         tau = None
         if tp.is_file():
             tau = OodThreshold.load(tp)
@@ -363,7 +358,7 @@ def build(weights: str, images: str, out: Path, *, k: int = 100, s: int | None =
     thr = calibrate_threshold(scores, eps_ood, scorer_id=f"{out.name}:{sha256_file(out)[:16]}",
                               calibration=f"{len(scores)} held-out images of {images} disjoint from the GGN set "
                                           f"(seed {seed}), top-scoring anchor each" + (f"; {description}" if description else ""))
-    tp = tau_path_for(out)
+    tp = basis_tau_path(out)
     blob = dict(thr.model_dump(), hyper={key: basis.hyper[key] for key in
                                          ("k", "k_kept", "s", "sketch", "seed", "p", "n_ggn", "imgsz", "nms_free")},
                 weights=str(weights), weights_sha256=extra["weights_sha256"], data=data)

@@ -34,9 +34,9 @@ from services.pose2d.slu_2d import (  # noqa: E402
     list_images,
     main,
     split_images,
-    tau_path_for,
 )
 from services.pose2d.yolo_detector import YoloPoseDetector, letterbox  # noqa: E402
+from shared.artefacts import basis_tau_path  # noqa: E402
 
 IMGSZ = 160
 N_IMAGES = 16
@@ -189,8 +189,8 @@ def test_build_cli_writes_artefacts_and_tau_is_the_conformal_quantile(model, ima
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["weights_sha256"] == sha256_file(ckpt) and meta["data"]["description"] == "synthetic shapes"
     assert meta["k"] == 12 and meta["s"] == 8000 and meta["n_ggn"] == 6 and meta["imgsz"] == IMGSZ
-    tau = OodThreshold.load(tau_path_for(out))
-    blob = json.loads(tau_path_for(out).read_text())
+    tau = OodThreshold.load(basis_tau_path(out))
+    blob = json.loads(basis_tau_path(out).read_text())
     assert blob["weights_sha256"] == sha256_file(ckpt) and blob["hyper"]["k"] == 12 and tau.n_cal == 9
     det = YoloPoseDetector(str(ckpt), device="cpu", imgsz=IMGSZ)
     scorer = Slu2dScorer.load(det.model, out, imgsz=IMGSZ, weights=ckpt)
@@ -215,7 +215,7 @@ def test_build_cli_writes_artefacts_and_tau_is_the_conformal_quantile(model, ima
     assert dets and all(d.ood_score is not None and d.ood == (d.ood_score > tau.tau) for d in dets)
     with pytest.raises(ValueError, match="backend='yolo'"):
         Pose2DSettings(slu_2d_basis=str(out))
-    tau_path_for(out).unlink()
+    basis_tau_path(out).unlink()
     with pytest.raises(FileNotFoundError, match="never hand-set"):
         make_detector(settings, None, logging.getLogger("test"))
     other = copy.deepcopy(model)
