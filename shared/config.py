@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 import typing
 from typing import Any, TypeVar
 
@@ -28,6 +30,20 @@ def _split_csv(value: Any) -> Any:
 
 # A list of strings that env vars and flags give comma-separated (``a,b``) or as JSON.
 CsvList = typing.Annotated[list[str], NoDecode, BeforeValidator(_split_csv)]
+
+
+def parse_floats(spec: str, count: int, what: str, form: str) -> list[float]:
+    """Exactly ``count`` finite numbers from a setting such as ``'x y z'`` (spaces, ',' or ';' separate them);
+    anything else is refused with ``what``, the value and the expected ``form``."""
+    try:
+        vals = [float(x) for x in re.split(r"[\s,;]+", spec.strip()) if x]
+    except ValueError:
+        raise ValueError(f"{what} {spec!r} is not {count} numbers {form}") from None
+    if len(vals) != count:
+        raise ValueError(f"{what} {spec!r} has {len(vals)} numbers, expected {count} {form}")
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{what} {spec!r} must be finite")
+    return vals
 
 
 def _flag(name: str, prefix: str) -> str:

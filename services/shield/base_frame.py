@@ -15,6 +15,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from shared.config import parse_floats
+
 IDENTITY_SPEC = "0 0 0 0 0 0"
 
 
@@ -55,15 +57,8 @@ def rotation_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
 @lru_cache(maxsize=8)
 def parse_base_pose(spec: str) -> BasePose:
     """``'x y z roll pitch yaw'`` (m, rad) -> BasePose; refuses anything else with the expected form."""
-    form = "'x y z roll pitch yaw' (m, rad: the base's URDF origin in the world frame)"
-    try:
-        vals = [float(v) for v in spec.replace(",", " ").split()]
-    except ValueError:
-        raise ValueError(f"robot base pose {spec!r} is not 6 numbers {form}") from None
-    if len(vals) != 6:
-        raise ValueError(f"robot base pose {spec!r} has {len(vals)} numbers, expected 6 {form}")
-    if not np.isfinite(vals).all():
-        raise ValueError(f"robot base pose {spec!r} must be finite")
+    vals = parse_floats(spec, 6, "robot base pose", "'x y z roll pitch yaw' (m, rad: the base's URDF origin "
+                        "in the world frame)")
     rot = rotation_rpy(*vals[3:])
     rot.setflags(write=False)
     origin = np.array(vals[:3])

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.config import parse_floats
+
 
 @dataclass(frozen=True)
 class RobotCapsules:
@@ -31,15 +33,7 @@ class RobotCapsules:
 
 def parse_workspace(specs: Sequence[str]) -> RobotCapsules:
     """Capsules from strings 'ax ay az bx by bz r' (metres); refuses anything else at start-up."""
-    rows = []
-    for spec in specs:
-        try:
-            vals = [float(x) for x in spec.replace(";", " ").split()]
-        except ValueError:
-            raise ValueError(f"workspace capsule {spec!r} is not 7 numbers 'ax ay az bx by bz r'") from None
-        if len(vals) != 7:
-            raise ValueError(f"workspace capsule {spec!r} has {len(vals)} numbers, expected 7 'ax ay az bx by bz r'")
-        rows.append(vals)
+    rows = [parse_floats(spec, 7, "workspace capsule", "'ax ay az bx by bz r'") for spec in specs]
     if not rows:
         raise ValueError("workspace needs at least one capsule")
     m = np.asarray(rows, dtype=float)
