@@ -8,9 +8,10 @@ fails are skipped, and said so); each camera's intrinsics by ``cv2.calibrateCame
 ``cv2.stereoCalibrate`` with the intrinsics fixed gives R, T (x_cam2 = R x_cam1 + T). The file is the
 stereo-pair layout of calibration_file.py (K1, D1, K2, D2, R, T, R1, T1, width, height, cam_names, plus
 rms and the pair count). Camera 1's world extrinsics R1/T1: ``--world cam1`` (world = camera-1 frame:
-NOT the robot base frame, fix it with a hand-eye calibration) or ``--world board:K`` (world = the
-board of pair K: origin at its first detected corner, x along the first row, z towards the cameras,
-i.e. up for a board lying on the floor at the robot base).
+its z is not up, which the motion model and the reachable sets assume; fix it with a hand-eye calibration)
+or ``--world board:K`` (world = the board of pair K: origin at its first detected corner, x along the first
+row, z towards the cameras, i.e. up for a board lying flat in the cell). The shield then takes the robot
+base's pose in this world frame (``HRC_SHIELD_ROBOT_BASE``; identity when the board origin is the base).
 
 Pairs whose per-view reprojection error after the mono calibration is far above the median
 (mis-detected corners) are dropped and the cameras calibrated again. Chessboard corner order can
@@ -221,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("calibration failed: %s", exc)
         return 1
     if args.world == "cam1":
-        log.warning("world frame = camera-1 frame (R1 = I): not the robot base frame; use --world board:K or "
+        log.warning("world frame = camera-1 frame (R1 = I): z is not up; use --world board:K or "
                     "replace R1/T1 with a hand-eye calibration")
     log.info("wrote %s (stereo rms %.3f px from %d pairs)", args.out, res.rms, res.pairs)
     return 0
