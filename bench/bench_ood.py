@@ -50,7 +50,7 @@ from services.motion.chain_calibration import (
     SimulatedChain,
     decoded_poses,
 )
-from services.motion.config import DEFAULT_CALIBRATION, MotionSettings, chain_tau_path
+from services.motion.config import DEFAULT_CALIBRATION, MotionSettings
 from services.motion.conformal import (
     CalibrationArtefact,
     CalibrationError,
@@ -91,7 +91,7 @@ from services.motion.slu_motion import (
     sample_windows,
 )
 from services.motion.windows import load_sequences
-from shared.artefacts import basis_tau_path
+from shared.artefacts import basis_tau_path, chain_tau_path
 
 RESULTS = Path(__file__).resolve().parent / "results" / "ood.json"
 CACHE = Path(__file__).resolve().parents[1] / "runs" / "slu"

@@ -21,8 +21,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.motion.config import DEFAULT_SLU_BASIS, chain_tau_path
+from services.motion.config import DEFAULT_SLU_BASIS
 from shared import keys
+from shared.artefacts import chain_tau_path
 from shared.inbox import Inbox
 from shared.logs import setup_logging
 from shared.messages import Occupancy, ShieldStatus

@@ -11,6 +11,13 @@ def basis_tau_path(basis: str | Path) -> Path:
     return basis.with_name(basis.stem + "_tau.json")
 
 
+def chain_tau_path(basis: str | Path) -> Path:
+    """The simulated-chain tau of an SLU_mot basis, ``<basis stem>_tau_simchain.json`` beside it (written by
+    services/motion/chain_calibration.py; torch-free, so the launcher can pair them)."""
+    basis = Path(basis)
+    return basis.with_name(basis.stem + "_tau_simchain.json")
+
+
 def file_sha256(path: str | Path) -> str:
     """sha256 of a file's bytes (hex), read in 1 MiB chunks."""
     h = hashlib.sha256()

@@ -28,7 +28,7 @@ import torch
 
 from services.camera.rig import calibration, sim_rig
 from services.camera.simulation.replay import ReplayMotion
-from services.motion.config import MotionSettings, chain_tau_path
+from services.motion.config import MotionSettings
 from services.motion.learned_predictor import MODELS_DIR
 from services.motion.ood_threshold import OodThreshold, calibrate_threshold
 from services.motion.service import pose_is_valid
@@ -46,7 +46,7 @@ from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import StereoInput
 from services.pose2d.simulated_detector import KAPPA, SimulatedDetector, person_box
 from services.pose2d.stereo_pose import StereoPoseEstimator
-from shared.artefacts import update_manifest
+from shared.artefacts import chain_tau_path, update_manifest
 from shared.codec import decode, encode
 from shared.joints import NUM_JOINTS
 from shared.messages import Pose3D, SimTruth

@@ -25,13 +25,6 @@ DEFAULT_SLU_BASIS = _MODELS / "slu_mot.pt"  # SLU_mot's basis for DEFAULT_MODEL 
 from shared.reachability import DEPLOYMENT_SPEED
 
 
-def chain_tau_path(basis: str | Path) -> Path:
-    """The simulated-chain tau of an SLU basis, ``<basis stem>_tau_simchain.json`` beside it (written by
-    services/motion/chain_calibration.py; torch-free, so the launcher can pair them)."""
-    basis = Path(basis)
-    return basis.with_name(basis.stem + "_tau_simchain.json")
-
-
 class MotionSettings(BaseSettings):
     """Motion service: Algorithm 1 per person, predictor, ISO 13855 / conformal occupancy.
 

@@ -89,24 +89,22 @@ def initial_uncertainty(settings: Pose2DSettings, source: str, log: logging.Logg
     the fixed correlations. Online calibration (``calibrate``) starts from the artefact when one exists for
     this backend, because until its ``calibrate_frames`` frames are in, the raw detector sigma would make
     valid poses over-confident (3D coverage ~79 % instead of ~94 % on the simulator, docs/pose2d.md)."""
+    fixed = CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
     if settings.cross_view == "fixed":
-        return CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
-    if settings.cross_view == "calibrate":
-        path = Path(settings.uncertainty_path)
-        model = load_uncertainty(path) if path.is_file() else None
-        if model is None or model.detector_source != source:
+        return fixed
+    path = Path(settings.uncertainty_path)
+    online = settings.cross_view == "calibrate"
+    model = load_uncertainty(path) if path.is_file() or not online else None  # 'artefact': a missing file is an error
+    if model is None or model.detector_source != source:
+        if online:
             log.warning("cross-view calibration: no uncertainty artefact for detector %r at %s, so the first %d "
                         "frames use the raw detector sigma", source, path, settings.calibrate_frames)
-            return CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
-        log.info("cross-view calibration starts from the artefact %s (sigma scale %s) until %d frames are in",
-                 path, model.summary(), settings.calibrate_frames)
-        return model
-    model = load_uncertainty(settings.uncertainty_path)
-    if model.detector_source != source:
-        raise ValueError(f"uncertainty artefact {settings.uncertainty_path} was calibrated for detector "
+            return fixed
+        assert model is not None  # 'artefact' loads (or raises) whether or not the file is there
+        raise ValueError(f"uncertainty artefact {path} was calibrated for detector "
                          f"{model.detector_source!r}, the backend is {source!r}: calibrate this detector")
-    log.info("uncertainty artefact %s (%s): sigma scale %s", settings.uncertainty_path, model.description,
-             model.summary())
+    log.info("uncertainty artefact %s (%s): sigma scale %s%s", path, model.description, model.summary(),
+             f"; online calibration replaces it after {settings.calibrate_frames} frames" if online else "")
     return model
 
 

@@ -17,6 +17,7 @@ and spawns nothing.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -95,7 +96,7 @@ class PersonTracker:
     def _gate(self, t: PersonTrack, stamp: float) -> float:
         return self.gate_m + self.gate_speed_mps * max(stamp - t.last_seen, 0.0)
 
-    def step(self, stamp: float, obs: list[Observation], rays: list[ViewRay] | tuple[ViewRay, ...] = ()) -> TrackStep:
+    def step(self, stamp: float, obs: list[Observation], rays: Sequence[ViewRay] = ()) -> TrackStep:
         tracks = list(self.tracks.values())
         cost = np.full((len(obs), len(tracks)), INFEASIBLE)
         for i, o in enumerate(obs):
@@ -132,7 +133,7 @@ class PersonTracker:
                 out.started.append(tid)
         return out
 
-    def _sight(self, unmatched: list[PersonTrack], rays: list[ViewRay] | tuple[ViewRay, ...], stamp: float) -> set[str]:
+    def _sight(self, unmatched: list[PersonTrack], rays: Sequence[ViewRay], stamp: float) -> set[str]:
         """Ids of the unmatched tracks a ray passes within the gate of (the nearest one per ray); their
         ``last_sighted`` becomes ``stamp``. The last centroid, not the extrapolation: a person occluded in
         one view has often stopped, and the gate grows with the time since the last 3D match anyway."""

@@ -3,8 +3,8 @@
 Why: the world frame of the wire (docs/wire.md) is whatever the camera calibration made it (a board on the
 table, a camera), while the robot's kinematics, its workspace envelope and its path are expressed in its base
 frame, and a cell may hold several robots, each with its own shield. Each person's sets are moved into the
-base frame once per message (a rigid motion keeps every radius); the robot's capsules go back to the world
-frame for the status, so viewers draw robot and people in one frame.
+base frame (a rigid motion keeps every radius); the robot's capsules go back to the world frame for the
+status, so viewers draw robot and people in one frame.
 
 The pose follows the URDF ``<origin xyz rpy>`` convention: the base origin at (x, y, z) in the world (m) and
 R_world_base = Rz(yaw) Ry(pitch) Rx(roll) (rad, fixed axes)."""
@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from shared.config import parse_floats
 
@@ -22,14 +23,12 @@ IDENTITY_SPEC = "0 0 0 0 0 0"
 
 @dataclass(frozen=True)
 class BasePose:
-    """The robot base in the world: ``rotation`` R_world_base [3, 3], ``origin`` [3] (m, world)."""
+    """The robot base in the world: ``rotation`` R_world_base [3, 3], ``origin`` [3] (m, world); ``is_identity``
+    (the default placement) lets both transforms hand their input back untouched."""
 
     rotation: np.ndarray
     origin: np.ndarray
-
-    @property
-    def is_identity(self) -> bool:
-        return bool(np.array_equal(self.rotation, np.eye(3)) and not self.origin.any())
+    is_identity: bool
 
     def to_base(self, points_world: np.ndarray) -> np.ndarray:
         """World points [..., 3] -> base frame: R^T (p - origin)."""
@@ -45,13 +44,8 @@ class BasePose:
 
 
 def rotation_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """Rz(yaw) Ry(pitch) Rx(roll) (URDF / ROS fixed-axis roll-pitch-yaw)."""
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
+    """Rz(yaw) Ry(pitch) Rx(roll) (URDF / ROS fixed-axis roll-pitch-yaw = scipy's extrinsic 'xyz')."""
+    return Rotation.from_euler("xyz", [roll, pitch, yaw]).as_matrix()
 
 
 @lru_cache(maxsize=8)
@@ -63,4 +57,4 @@ def parse_base_pose(spec: str) -> BasePose:
     rot.setflags(write=False)
     origin = np.array(vals[:3])
     origin.setflags(write=False)
-    return BasePose(rot, origin)
+    return BasePose(rot, origin, not any(vals))
