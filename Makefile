@@ -29,8 +29,9 @@ test: $(STAMP) $(YOLO_STAMP) compose-check
 	YOLO_OFFLINE=1 YOLO_CONFIG_DIR=$(CURDIR)/out/ultralytics $(YOLO_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/pose2d/test_yolo_sigma.py tests/pose2d/test_slu_2d.py
 
 compose-check: $(STAMP)
-	$(VENV)/bin/check-jsonschema --builtin-schema vendor.compose-spec compose.yaml
+	$(VENV)/bin/check-jsonschema --builtin-schema vendor.compose-spec compose.yaml deploy/compose.cameras.yaml
 	$(VENV)/bin/docker-compose -f compose.yaml config --quiet
+	$(VENV)/bin/docker-compose -f compose.yaml -f deploy/compose.cameras.yaml --profile viewer config --quiet
 
 # Benchmarks: each prints our figures beside the baselines and writes bench/results/<name>.json.
 bench-motion: $(STAMP)
@@ -55,12 +56,12 @@ bench-faults: $(STAMP)
 	$(PY) -m bench.bench_faults
 
 # Optional YOLO26-pose extra in its own venv (CUDA torch 2.14.1, ~5.5 GB; ~4 min from local wheels).
-$(YOLO_STAMP): requirements-yolo.txt
+$(YOLO_STAMP): requirements-yolo.txt requirements-yolo-nodeps.txt
 	@free_kb=$$(df -Pk . | awk 'NR==2 {print $$4}'); if [ "$$free_kb" -lt 6500000 ]; then \
 	  echo "make: $(YOLO_VENV) needs ~6.5 GB of free disk (CUDA torch 2.14.1); only $$((free_kb / 1024)) MB free here" >&2; exit 1; fi
 	test -x $(YOLO_VENV)/bin/python || $(PYTHON) -m venv $(YOLO_VENV)
 	$(YOLO_VENV)/bin/pip install -q -r requirements-yolo.txt
-	$(YOLO_VENV)/bin/pip install -q --no-deps ultralytics==8.4.190
+	$(YOLO_VENV)/bin/pip install -q --no-deps -r requirements-yolo-nodeps.txt
 	touch $(YOLO_STAMP)
 
 venv-yolo: $(YOLO_STAMP)

@@ -1,6 +1,8 @@
 # The pipeline as separate containers over one Zenoh router: `docker compose up`.
 # Every service is swappable: change its image/command, or its HRC_* environment (backend, endpoints).
 # Any Zenoh client can subscribe to hrc/occupancy/** on tcp/<host>:7447 (docs/wire.md).
+# Real stereo cameras + YOLO26-pose on a GPU: docker compose -f compose.yaml -f deploy/compose.cameras.yaml up
+# (deploy/README.md).
 name: hrc
 
 x-service: &service

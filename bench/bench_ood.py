@@ -60,15 +60,6 @@ from services.motion.conformal import (
 )
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
 from services.motion.model import WorldPredictor
-from services.motion.ood_threshold import OodThreshold, conformal_quantile
-from services.motion.slu import (
-    SluBasis,
-    SluScorer,
-    build_basis,
-    jacobian,
-    peak_rss_mb,
-    sha256_file,
-)
 from services.motion.slu_motion import (
     CAL_SUBJECTS,
     DEFAULT_BASIS_PATH,
@@ -92,6 +83,15 @@ from services.motion.slu_motion import (
 )
 from services.motion.windows import load_sequences
 from shared.artefacts import basis_tau_path, chain_tau_path
+from shared.ood_threshold import OodThreshold, conformal_quantile
+from shared.slu import (
+    SluBasis,
+    SluScorer,
+    build_basis,
+    jacobian,
+    peak_rss_mb,
+    sha256_file,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results" / "ood.json"
 CACHE = Path(__file__).resolve().parents[1] / "runs" / "slu"

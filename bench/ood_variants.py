@@ -26,8 +26,8 @@ from bench.bench_ood import auroc, shuffled
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, load_model
 from services.motion.model import WorldPredictor
 from services.motion.reduced_model import MotionReducedModel, full_backbone_reduction, reduced_step
-from services.motion.slu import ModuleReduction, SluScorer, build_basis, jacobian
 from services.motion.slu_motion import CAL_SUBJECTS, GGN_SUBJECTS, batches_of, estimated_inputs, sample_windows
+from shared.slu import ModuleReduction, SluScorer, build_basis, jacobian
 
 OUT = Path(__file__).resolve().parent / "results" / "ood_variants.json"
 

@@ -6,8 +6,9 @@
 FROM python:3.11-slim
 ENV PYTHONUNBUFFERED=1 PYTHONPATH=/app PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
-COPY requirements.txt .
-RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -r requirements.txt
+# The packages this service imports (image-requirements.txt), at the versions requirements.txt pins.
+COPY requirements.txt services/camera/image-requirements.txt /tmp/pins/
+RUN pip install --no-cache-dir -c /tmp/pins/requirements.txt -r /tmp/pins/image-requirements.txt
 COPY shared/ shared/
 COPY services/__init__.py services/__init__.py
 COPY services/camera/ services/camera/

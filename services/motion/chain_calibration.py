@@ -30,7 +30,6 @@ from services.camera.rig import calibration, sim_rig
 from services.camera.simulation.replay import ReplayMotion
 from services.motion.config import MotionSettings
 from services.motion.learned_predictor import MODELS_DIR
-from services.motion.ood_threshold import OodThreshold, calibrate_threshold
 from services.motion.service import pose_is_valid
 from services.motion.slu_motion import (
     DEFAULT_BASIS_PATH,
@@ -51,6 +50,7 @@ from shared.codec import decode, encode
 from shared.joints import NUM_JOINTS
 from shared.messages import Pose3D, SimTruth
 from shared.metrics import Counters
+from shared.ood_threshold import OodThreshold, calibrate_threshold
 
 log = logging.getLogger(__name__)
 CAMS = ["cam0", "cam1"]

@@ -43,6 +43,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from shared.artefacts import file_sha256  # noqa: F401  (re-exported for callers)
+from shared.conformal_quantile import CalibrationError, conformal_quantile, conformal_rank
 from shared.joints import JOINT_NAMES
 
 COV_FLOOR_M2 = 1e-6  # (1 mm)^2: lambda_max below this is floored, so A stays finite
@@ -52,10 +53,6 @@ ARTEFACT_VERSION = 1
 CalibratorKind = Literal["per_cell", "pooled", "max_score", "per_cell_binned", "max_score_binned",
                          "per_cell_session", "max_score_session", "per_cell_session_scaled"]
 SESSION_DELTA = 0.1  # session-level calibrators: P(a new recording's coverage >= 1 - eps) >= 0.9
-
-
-class CalibrationError(ValueError):
-    """Calibration impossible (too few scores) or an artefact that does not verify."""
 
 
 # --------------------------------------------------------------------------- scores
@@ -96,30 +93,6 @@ def mahalanobis_scores(truth: np.ndarray, means: np.ndarray, covs: np.ndarray) -
 
 
 # --------------------------------------------------------------------------- quantiles
-
-
-def conformal_rank(n: int, eps: float) -> int:
-    """1-based rank ceil((1 - eps)(n + 1)) of the conformal quantile among n scores.
-
-    Raises CalibrationError when the rank exceeds n (the set would have to be unbounded)."""
-    if not 0.0 < eps < 1.0:
-        raise ValueError(f"epsilon must be in (0, 1), got {eps}")
-    # Exact rational arithmetic on the given float: (1 - 0.01) * 100 is 99.00000000000001 in floats.
-    k = math.ceil((1 - Fraction(eps)) * (n + 1))
-    if k > n:
-        raise CalibrationError(
-            f"{n} calibration scores are too few for epsilon={eps}: need at least "
-            f"{math.ceil((1 - Fraction(eps)) / Fraction(eps))}"
-        )
-    return max(k, 1)
-
-
-def conformal_quantile(scores: np.ndarray, eps: float) -> float:
-    """The ceil((1 - eps)(n + 1))-th smallest score (finite-sample corrected split conformal)."""
-    s = np.asarray(scores, dtype=np.float64).ravel()
-    s = s[~np.isnan(s)]  # NaN marks "not in this cell/bin"; +inf stays (a miss: conservative)
-    k = conformal_rank(int(s.size), eps)
-    return float(np.partition(s, k - 1)[k - 1])
 
 
 def _check_scores(scores: np.ndarray) -> np.ndarray:

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.motion.model_config import MotionModelConfig
 from services.motion.model import DCTFormer, WorldPredictor
+from services.motion.model_config import MotionModelConfig
 
 log = logging.getLogger(__name__)
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -29,7 +29,7 @@ class ModelInputError(ValueError):
 
 def load_model(path: str | os.PathLike[str] = DEFAULT_MODEL_PATH) -> DCTFormer:
     """The eval-mode DCTFormer stored in a shipped (or training) checkpoint."""
-    ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
+    ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)  # tensors and plain data only
     model = DCTFormer(MotionModelConfig(**ckpt["model_config"]))
     model.load_state_dict(ckpt["model"])
     return model.eval()

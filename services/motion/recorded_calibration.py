@@ -34,7 +34,6 @@ import zenoh
 
 from services.motion.chain_calibration import all_valid_windows, window_scores
 from services.motion.config import MotionSettings
-from services.motion.ood_threshold import OodThreshold, calibrate_threshold
 from services.motion.service import MAX_CATCH_UP_TICKS, pose_is_valid
 from services.motion.slu_motion import DEFAULT_BASIS_PATH, EPS_OOD, MotionSluScorer, basis_id, build_slu_scorer
 from services.viewer.recording import read
@@ -44,6 +43,7 @@ from shared.errors import WireError
 from shared.joints import NUM_JOINTS
 from shared.messages import Pose3D
 from shared.metrics import Counters
+from shared.ood_threshold import OodThreshold, calibrate_threshold
 
 log = logging.getLogger(__name__)
 

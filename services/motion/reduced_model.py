@@ -20,8 +20,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.motion.model import DCTFormer, WorldPredictor, canonical_frame, covariance_features, velocity_noise_shrink
-from services.motion.slu import Batch, Factor, ModuleReduction
 from shared.joints import JOINT_INDEX
+from shared.slu import Batch, Factor, ModuleReduction
 
 REDUCED_JOINTS: tuple[int, ...] = (JOINT_INDEX["head"], JOINT_INDEX["l_wrist"], JOINT_INDEX["r_wrist"])
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
@@ -72,7 +72,7 @@ def _gelu_grad(x: torch.Tensor) -> torch.Tensor:
 
 
 class MotionReducedModel:
-    """:class:`services.motion.slu.ReducedModel` of the DCT transformer (readout parameters).
+    """:class:`shared.slu.ReducedModel` of the DCT transformer (readout parameters).
 
     Inputs of ``prepare``: world poses [B, K_I, J, 3] m, covs [B, K_I, J, 3, 3] m^2, valid [B, K_I].
     Batch: (xhat [B, D, d], R [B, 3, 3], offset [B, 9]). Output: world means [B, 9] (3 joints x xyz).

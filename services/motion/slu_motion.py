@@ -35,12 +35,12 @@ import torch
 from services.motion.config import DEFAULT_SLU_BASIS
 from services.motion.learned_predictor import DEFAULT_MODEL_PATH, MODELS_DIR, load_model
 from services.motion.model import DCTFormer
-from services.motion.ood_threshold import OodThreshold, calibrate_threshold
 from services.motion.reduced_model import MotionReducedModel
-from services.motion.slu import SluBasis, SluScorer, build_basis, sha256_file
 from services.motion.training.estimated_inputs import simulate_estimated_inputs
 from services.motion.windows import WindowBank, load_sequences
 from shared.artefacts import basis_tau_path, update_manifest
+from shared.ood_threshold import OodThreshold, calibrate_threshold
+from shared.slu import SluBasis, SluScorer, build_basis, sha256_file
 
 log = logging.getLogger(__name__)
 DEFAULT_BASIS_PATH = DEFAULT_SLU_BASIS

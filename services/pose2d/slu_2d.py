@@ -23,8 +23,8 @@ neighbourhood of its input, so the batch carries that zero-padded patch of the f
 the anchor's level (one-hot) and grid point: the tail is then a few small matmuls per sample.
 
 Offline: ``python -m services.pose2d.slu_2d build --weights W --images DIR_OR_GLOB --out models/slu_2d.pt``
-builds the basis (services/motion/slu.py) on the top-scoring anchor of a subsample of images, then
-sets tau as the conformal (1 - eps_OOD) quantile (services/motion/ood_threshold.py) of the scores of
+builds the basis (shared/slu.py) on the top-scoring anchor of a subsample of images, then
+sets tau as the conformal (1 - eps_OOD) quantile (shared/ood_threshold.py) of the scores of
 disjoint held-out images (``<stem>_tau.json``). Online: :class:`Slu2dScorer` is the detector's
 ``OodScorer`` hook; it reuses the backbone features of the detector's own forward pass.
 """
@@ -49,9 +49,9 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_weights
 from tqdm import tqdm
 
-from services.motion.ood_threshold import OodThreshold, calibrate_threshold
-from services.motion.slu import Batch, ParamTable, SluBasis, SluScorer, build_basis, sha256_file
 from shared.artefacts import basis_tau_path
+from shared.ood_threshold import OodThreshold, calibrate_threshold
+from shared.slu import Batch, ParamTable, SluBasis, SluScorer, build_basis, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +84,7 @@ def _folded_conv(block: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class YoloPoseReduced:
-    """:class:`services.motion.slu.ReducedModel` of a YOLO26-pose model (see the module docstring).
+    """:class:`shared.slu.ReducedModel` of a YOLO26-pose model (see the module docstring).
 
     ``prepare(x, anchors)``: letterboxed input [B, 3, h, w] (or [1, ...] with several anchors of that
     image) and anchor indices [B] into the head's concatenated anchor list (None: each image's

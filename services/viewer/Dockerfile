@@ -3,9 +3,9 @@
 FROM python:3.11-slim
 ENV PYTHONUNBUFFERED=1 PYTHONPATH=/app PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
-COPY requirements.txt .
-RUN grep -v '^torch' requirements.txt > /tmp/req.txt \
- && pip install --no-cache-dir -r /tmp/req.txt foxglove-sdk==0.30.3 mcap==1.6.0
+# The packages this service imports (image-requirements.txt), at the versions requirements.txt pins.
+COPY requirements.txt services/viewer/image-requirements.txt /tmp/pins/
+RUN pip install --no-cache-dir -c /tmp/pins/requirements.txt -r /tmp/pins/image-requirements.txt
 COPY shared/ shared/
 COPY services/__init__.py services/__init__.py
 COPY services/viewer/ services/viewer/

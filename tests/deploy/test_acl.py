@@ -21,6 +21,7 @@ from deploy.gen_credentials import write_credentials
 from shared import healthcheck, keys
 from shared.zenoh_session import ZenohConfig, build_config
 from tests.conftest import ROOT, free_port
+from tests.deploy.compose_config import compose_config
 
 ROUTER_CONFIG = ROOT / "deploy" / "zenoh" / "router.json5"
 USERS = ["camera", "pose2d", "motion", "shield", "viewer", "observer"]
@@ -181,15 +182,9 @@ def test_router_config_loads_in_python_zenoh() -> None:
     assert json.loads(conf.get_json("transport/link/tx/queue/size/real_time")) == 16
 
 
-def _compose_json() -> dict:
-    out = subprocess.run([str(ROOT / ".venv/bin/docker-compose"), "-f", "compose.yaml", "config", "--format", "json"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    return json.loads(out.stdout)
-
-
 def test_compose_validates_offline() -> None:
-    for argv in ([str(ROOT / ".venv/bin/check-jsonschema"), "--builtin-schema", "vendor.compose-spec", "compose.yaml"],
+    for argv in ([str(ROOT / ".venv/bin/check-jsonschema"), "--builtin-schema", "vendor.compose-spec", "compose.yaml",
+                  "deploy/compose.cameras.yaml"],
                  [str(ROOT / ".venv/bin/docker-compose"), "-f", "compose.yaml", "config", "--quiet"]):
         if not Path(argv[0]).exists():
             pytest.skip(f"{argv[0]} not installed (requirements-dev.txt)")
@@ -198,9 +193,7 @@ def test_compose_validates_offline() -> None:
 
 
 def test_compose_mounts_acl_and_gives_each_service_an_identity() -> None:
-    if not (ROOT / ".venv/bin/docker-compose").exists():
-        pytest.skip("compose-go not installed (requirements-dev.txt)")
-    services = _compose_json()["services"]
+    services = compose_config()["services"]
     router = services["zenoh"]
     assert "/etc/zenoh/router.json5" in router["command"]
     targets = {v["target"]: v["source"] for v in router["volumes"]}

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from services.motion.ood_threshold import OodThreshold, calibrate_threshold, conformal_quantile, conformal_rank
+from shared.ood_threshold import OodThreshold, calibrate_threshold, conformal_quantile, conformal_rank
 
 
 def test_rank_and_small_n() -> None:

@@ -11,7 +11,6 @@ import pytest
 
 from services.motion.chain_calibration import window_scores
 from services.motion.config import MotionSettings
-from services.motion.ood_threshold import conformal_quantile
 from services.motion.recorded_calibration import (
     calibrate_from_recordings,
     exceedance_interval,
@@ -23,6 +22,7 @@ from services.viewer.recording import WireFile
 from shared import keys
 from shared.codec import encode
 from shared.messages import Pose3D
+from shared.ood_threshold import conformal_quantile
 
 T0 = 1.7e9
 BASE = np.array([[0.0, 0.0, 1.6], [0.1, 0.0, 1.4], [-0.1, 0.0, 1.4], [0.2, 0.0, 1.2], [-0.2, 0.0, 1.2],

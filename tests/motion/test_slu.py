@@ -11,7 +11,7 @@ from torch import nn
 from services.motion.model import DCTFormer, WorldPredictor
 from services.motion.model_config import MotionModelConfig
 from services.motion.reduced_model import MotionReducedModel, full_backbone_reduction
-from services.motion.slu import (
+from shared.slu import (
     IdentitySketch,
     ModuleReduction,
     ParamTable,
@@ -282,9 +282,9 @@ def test_service_slu_model_picks_the_linearised_network(tmp_path) -> None:  # ty
     """--slu-model: SLU_mot linearises that network (the sentinel), not the predictor; a basis built for
     one network is refused for the other (the sha256 check), so a mismatch can never score silently."""
     from services.motion.config import MotionSettings
-    from services.motion.ood_threshold import calibrate_threshold
-    from services.motion.slu import sha256_file
     from services.motion.slu_motion import slu_from_settings
+    from shared.ood_threshold import calibrate_threshold
+    from shared.slu import sha256_file
 
     paths = {}
     for name, seed in (("predictor", 3), ("sentinel", 4)):
@@ -350,8 +350,8 @@ def test_calibrate_after_a_rebuild_ignores_the_stale_tau(tmp_path, monkeypatch) 
     """A rebuilt basis leaves the old tau artefact naming the old basis: the online loader refuses it, and
     ``calibrate`` (slu_motion all) must not load it, only replace it."""
     from services.motion import slu_motion
-    from services.motion.ood_threshold import OodThreshold, calibrate_threshold
-    from services.motion.slu import sha256_file
+    from shared.ood_threshold import OodThreshold, calibrate_threshold
+    from shared.slu import sha256_file
 
     core = _core(7)
     model_path = tmp_path / "m.pt"

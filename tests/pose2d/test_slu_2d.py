@@ -24,8 +24,6 @@ import cv2  # noqa: E402
 import torch  # noqa: E402
 from ultralytics.nn.tasks import PoseModel  # noqa: E402
 
-from services.motion.ood_threshold import OodThreshold, conformal_quantile  # noqa: E402
-from services.motion.slu import SluBasis, build_basis, jacobian, sha256_file  # noqa: E402
 from services.pose2d.slu_2d import (  # noqa: E402
     REDUCED_KPTS,
     Slu2dScorer,
@@ -37,6 +35,8 @@ from services.pose2d.slu_2d import (  # noqa: E402
 )
 from services.pose2d.yolo_detector import YoloPoseDetector, letterbox  # noqa: E402
 from shared.artefacts import basis_tau_path  # noqa: E402
+from shared.ood_threshold import OodThreshold, conformal_quantile  # noqa: E402
+from shared.slu import SluBasis, build_basis, jacobian, sha256_file  # noqa: E402
 
 IMGSZ = 160
 N_IMAGES = 16

@@ -30,11 +30,15 @@ def moved(occ: Occupancy, spec: str) -> Occupancy:
 
 
 def test_rpy_matches_axis_rotations_and_round_trips():
+    from scipy.spatial.transform import Rotation  # independent oracle (extrinsic x-y-z = URDF rpy)
+
+    ex, ey, ez = np.eye(3)
+    np.testing.assert_allclose(rotation_rpy(0, 0, np.pi / 2) @ ex, ey, atol=1e-12)  # yaw: x -> y
+    np.testing.assert_allclose(rotation_rpy(0, np.pi / 2, 0) @ ez, ex, atol=1e-12)  # pitch: z -> x
+    np.testing.assert_allclose(rotation_rpy(np.pi / 2, 0, 0) @ ey, ez, atol=1e-12)  # roll: y -> z
     r, p, y = 0.3, -0.7, 2.1
-    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
-    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
-    np.testing.assert_allclose(rotation_rpy(r, p, y), rz @ ry @ rx, atol=1e-12)
+    for angles in ([r, p, y], *np.random.default_rng(1).uniform(-4, 4, (20, 3))):
+        np.testing.assert_allclose(rotation_rpy(*angles), Rotation.from_euler("xyz", angles).as_matrix(), atol=1e-12)
     pose = parse_base_pose(f"0.1 -2 0.5 {r} {p} {y}")
     pts = np.random.default_rng(0).normal(size=(4, 5, 3))
     np.testing.assert_allclose(pose.to_base(pose.to_world(pts)), pts, atol=1e-12)

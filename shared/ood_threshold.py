@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, Field
 
-from services.motion.conformal import CalibrationError
-from services.motion.conformal import conformal_quantile as _sets_quantile
-from services.motion.conformal import conformal_rank as _sets_rank
+from shared.conformal_quantile import CalibrationError
+from shared.conformal_quantile import conformal_quantile as _sets_quantile
+from shared.conformal_quantile import conformal_rank as _sets_rank
 
 
 class OodThreshold(BaseModel):

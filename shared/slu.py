@@ -13,8 +13,9 @@ An identity "sketch" gives the unsketched dense low-rank score (the test oracle)
 
 Online, the paper's score only needs ||J A||_F^2 with A = S^T U_S (p x k'), folded once at load: the
 same number as the sketch path without t SRFTs per query (docs/notes/slu_ood.md §2.2, §3).
-Generic: anything implementing :class:`ReducedModel` (the motion model in reduced_model.py; the pose
-model later) can be scored.
+Generic: anything implementing :class:`ReducedModel` can be scored. It lives in shared/ because two
+services use it: motion (SLU_mot, services/motion/reduced_model.py) and pose2d (SLU_2D over the YOLO26-pose
+head, services/pose2d/slu_2d.py).
 """
 from __future__ import annotations
 
@@ -31,7 +32,6 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import scipy.fft as sfft
 import torch
-
 from scipy.linalg import eigh_tridiagonal
 from torch import nn
 from torch.func import functional_call, jacrev, jvp, vjp, vmap
@@ -39,6 +39,7 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from tqdm import tqdm
 
 from shared.artefacts import file_sha256 as sha256_file  # noqa: F401  (re-exported)
+
 log = logging.getLogger(__name__)
 
 Batch = tuple[torch.Tensor, ...]
@@ -346,7 +347,7 @@ class SluBasis:
 
     @classmethod
     def load(cls, path: str | Path) -> "SluBasis":
-        blob = torch.load(Path(path), map_location="cpu", weights_only=False)
+        blob = torch.load(Path(path), map_location="cpu", weights_only=True)  # tensors and plain data only
         if blob.get("version") != ARTEFACT_VERSION:
             raise ValueError(f"{path}: SLU artefact version {blob.get('version')} != {ARTEFACT_VERSION}")
         sk = blob["sketch"]
