@@ -229,7 +229,9 @@ def test_image_installs_every_package_the_service_imports_pinned(image: Image) -
     assert not lacking, f"{image.dockerfile} lacks packages the service imports: {lacking}"
     unpinned = sorted(n for n, spec in pins.items() if not spec)
     assert not unpinned, f"{image.dockerfile}: no pinned version for {unpinned}"
-    assert image.optional <= set(needed) | image.optional and not (image.optional & installed)
+    stale = sorted(image.optional - set(needed))
+    assert not stale, f"{image.dockerfile}: 'optional' lists {stale}, which the service does not import"
+    assert not image.optional & installed, f"{image.dockerfile} installs what it lists as optional"
 
 
 def test_optional_packages_are_what_the_yolo_image_adds() -> None:
