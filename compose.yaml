@@ -56,6 +56,8 @@ services:
       HRC_ZENOH_USER: camera
       HRC_CAMERA_BACKEND: sim          # sim | devices | files
       HRC_CAMERA_RATE_HZ: "25"
+      # The simulated cell is built round the robot: the same base pose as the shield's.
+      HRC_CAMERA_ROBOT_BASE: ${HRC_ROBOT_BASE:-0 0 0 0 0 0}
 
   pose2d:
     <<: *service
@@ -120,8 +122,9 @@ services:
     environment:
       <<: *env
       HRC_ZENOH_USER: shield
-      # The robot base's pose in the calibration's world frame, 'x y z roll pitch yaw' (m, rad).
-      HRC_SHIELD_ROBOT_BASE: ${HRC_SHIELD_ROBOT_BASE:-0 0 0 0 0 0}
+      # The robot base's pose in the calibration's world frame, 'x y z roll pitch yaw' (m, rad):
+      # HRC_ROBOT_BASE in the shell or .env sets it here and for the simulated camera.
+      HRC_SHIELD_ROBOT_BASE: ${HRC_ROBOT_BASE:-0 0 0 0 0 0}
 
   # Live viewer (optional): `docker compose --profile viewer up`, then open ws://<host>:8765 in
   # Foxglove. Record the raw wire instead with `command: ["python", "-m", "services.viewer", "record",

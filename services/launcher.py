@@ -24,6 +24,7 @@ from pathlib import Path
 from services.motion.config import DEFAULT_SLU_BASIS
 from shared import keys
 from shared.artefacts import chain_tau_path
+from shared.base_pose import parse_base_pose
 from shared.inbox import Inbox
 from shared.logs import setup_logging
 from shared.messages import Occupancy, ShieldStatus
@@ -66,6 +67,16 @@ def simulated_chain_env(env: dict[str, str], extra: dict[str, list[str]] | None 
     if simulated and basis and "HRC_MOTION_SLU_TAU" not in env and chain_tau_for(basis).is_file():
         return dict(env, HRC_MOTION_SLU_TAU=str(chain_tau_for(basis)))
     return env
+
+
+def robot_base_env(env: dict[str, str], spec: str) -> dict[str, str]:
+    """One robot base pose for the shield (``HRC_SHIELD_ROBOT_BASE``) and the simulated camera
+    (``HRC_CAMERA_ROBOT_BASE``: it builds its cell round the robot), so the two cannot disagree by accident;
+    a per-service variable already set is kept. A malformed pose is refused here, before anything starts."""
+    if not spec:
+        return env
+    parse_base_pose(spec)
+    return {"HRC_SHIELD_ROBOT_BASE": spec, "HRC_CAMERA_ROBOT_BASE": spec, **env}
 
 
 _PR_SET_PDEATHSIG = 1
@@ -166,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-restart", action="store_true", help="do not restart crashed services")
     p.add_argument("--restart-delay-s", type=float, default=1.0)
     p.add_argument("--status-every-s", type=float, default=2.0)
+    p.add_argument("--robot-base", default=os.environ.get("HRC_ROBOT_BASE", ""),
+                   help="the robot base's pose in the world, 'x y z roll pitch yaw' (m, rad), for the shield and the "
+                        "simulated cell (env HRC_ROBOT_BASE; default: at the world origin)")
     for name in PIPELINE:
         p.add_argument(f"--{name}-args", default="", help=f"extra flags for services.{name} (one string)")
     ns = p.parse_args(argv)
@@ -178,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         (ROOT / ns.render).parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONUNBUFFERED="1")
     extra = {n: getattr(ns, f"{n}_args").split() for n in PIPELINE}
-    env = simulated_chain_env(env, extra)
+    env = robot_base_env(simulated_chain_env(env, extra), ns.robot_base)
     children = build_children(ns.endpoint, not ns.no_router, ns.render or None, ns.duration, extra, ns.render_nice)
 
     stop = threading.Event()

@@ -52,3 +52,17 @@ def test_each_chain_tau_artefact_belongs_to_its_basis() -> None:
         scorer = build_slu_scorer(model and ROOT / model, ROOT / basis, chain_tau_for(basis))
         assert scorer.tau is not None and "simulated 2D stage" in scorer.tau.calibration
         assert scorer.tau.tau > build_slu_scorer(model and ROOT / model, ROOT / basis).tau.tau  # type: ignore[union-attr]
+
+
+def test_one_robot_base_for_the_shield_and_the_simulated_cell() -> None:
+    import pytest
+
+    from services.launcher import robot_base_env
+
+    spec = "1 0.5 0 0 0 1.57"
+    env = robot_base_env({"PATH": "/bin"}, spec)
+    assert env["HRC_SHIELD_ROBOT_BASE"] == env["HRC_CAMERA_ROBOT_BASE"] == spec and env["PATH"] == "/bin"
+    assert robot_base_env({"HRC_SHIELD_ROBOT_BASE": "0 0 0 0 0 1"}, spec)["HRC_SHIELD_ROBOT_BASE"] == "0 0 0 0 0 1"
+    assert robot_base_env({"A": "b"}, "") == {"A": "b"}  # no pose given: the services' own defaults
+    with pytest.raises(ValueError, match="x y z roll pitch yaw"):
+        robot_base_env({}, "1 2 3")

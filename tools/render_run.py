@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import os
 import signal
 import threading
 import time
@@ -25,6 +26,7 @@ import numpy as np
 from services.camera.rig import PinholeCamera
 from services.camera.ticker import RateTicker
 from shared import keys
+from shared.base_pose import IDENTITY_SPEC, BasePose, parse_base_pose
 from shared.codec import decode
 from shared.errors import WireError
 from shared.joints import JOINT_INDEX as J
@@ -128,18 +130,25 @@ def camera_panel(cam: str, snap: Snapshot, now: float) -> np.ndarray:
 
 
 class OrthoView:
-    """Orthographic view of the world: axes (i, j) of the world on the image's (right, up)."""
+    """Orthographic view of the robot cell: axes (i, j) of the robot's base frame on the image's (right, up).
+    World points are moved into the base frame first (``base``: the shield's robot_base), so the plan views
+    show the cell the same way wherever the calibration put the robot."""
 
     def __init__(self, axes: tuple[int, int], lo: tuple[float, float], hi: tuple[float, float],
-                 size: tuple[int, int] = VIEW) -> None:
+                 size: tuple[int, int] = VIEW, base: BasePose | None = None) -> None:
         self.axes = axes
+        self.base = base or parse_base_pose(IDENTITY_SPEC)
         self.size = size
         self.scale = min(size[0] / (hi[0] - lo[0]), size[1] / (hi[1] - lo[1]))
         self.lo = np.array(lo, float)
         self.hi = np.array(hi, float)
 
     def px(self, p: np.ndarray) -> np.ndarray:
-        p = np.asarray(p, float)[..., list(self.axes)]
+        """Pixels of world points [..., 3]."""
+        return self._view_px(self.base.to_base(np.asarray(p, float)))
+
+    def _view_px(self, p: np.ndarray) -> np.ndarray:
+        p = p[..., list(self.axes)]
         u = (p[..., 0] - self.lo[0]) * self.scale
         v = self.size[1] - (p[..., 1] - self.lo[1]) * self.scale
         return np.stack([u, v], axis=-1)
@@ -157,14 +166,20 @@ class OrthoView:
                 a[self.axes[i]] = b[self.axes[i]] = x
                 a[self.axes[1 - i]], b[self.axes[1 - i]] = self.lo[1 - i], self.hi[1 - i]
                 col = (170, 170, 170) if abs(x) < 1e-9 else (222, 222, 222)
-                cv2.line(img, self.pt(a), self.pt(b), col, 1, cv2.LINE_AA)
+                ua, ub = (tuple(int(round(float(c))) for c in self._view_px(q)) for q in (a, b))
+                cv2.line(img, ua, ub, col, 1, cv2.LINE_AA)
         _text(img, title, (10, 22), 0.55)
         return img
 
 
 # Both views span x in [-1.5, 5] m (robot at 0, people start ~3-4 m out) at the panel's aspect.
-TOP = OrthoView((0, 1), (-1.5, -2.03), (5.0, 2.03))
-SIDE = OrthoView((0, 2), (-1.5, -0.2), (5.0, 3.86))
+def plan_views(base: BasePose | None = None) -> tuple[OrthoView, OrthoView]:
+    """The top (x-y) and side (x-z) views of the cell round the robot at ``base`` (default: the world origin)."""
+    return (OrthoView((0, 1), (-1.5, -2.03), (5.0, 2.03), base=base),
+            OrthoView((0, 2), (-1.5, -0.2), (5.0, 3.86), base=base))
+
+
+TOP, SIDE = plan_views()
 
 
 def _capsule(img: np.ndarray, view: OrthoView, a: np.ndarray, b: np.ndarray, r: float,
@@ -211,7 +226,7 @@ def world_panel(view: OrthoView, title: str, snap: Snapshot) -> np.ndarray:
         if pose.joints is not None:
             uv = view.px(pose.joints)
             _skeleton2d(img, uv, np.ones(len(uv), bool), (40, 40, 220) if pose.ood else POSE_COL, 3)
-    cv2.circle(img, view.pt(np.zeros(3)), 4, (0, 0, 0), -1)
+    cv2.circle(img, view.pt(view.base.origin), 4, (0, 0, 0), -1)  # the robot base
     return img
 
 
@@ -235,7 +250,8 @@ def status_lines(snap: Snapshot, now: float) -> list[tuple[str, tuple[int, int, 
     return lines
 
 
-def render_composite(snap: Snapshot, now: float | None = None) -> np.ndarray:
+def render_composite(snap: Snapshot, now: float | None = None,
+                     views: tuple[OrthoView, OrthoView] = (TOP, SIDE)) -> np.ndarray:
     """One composite image (BGR) of everything in ``snap``; works with any stream absent."""
     now = time.time() if now is None else now
     cams = [c.cam for c in snap.calibration.cameras] if snap.calibration is not None else []
@@ -244,8 +260,9 @@ def render_composite(snap: Snapshot, now: float | None = None) -> np.ndarray:
         cams = ["cam0", "cam1"]
     top = np.hstack([camera_panel(c, snap, now) for c in cams[:2]] +
                     ([np.full((PANEL[1], PANEL[0], 3), 200, np.uint8)] if len(cams) == 1 else []))
-    bottom = np.hstack([world_panel(TOP, "top view (x right, y up)", snap),
-                        world_panel(SIDE, "side view (x right, z up)", snap)])
+    frame = "" if views[0].base.is_identity else ", robot base frame"
+    bottom = np.hstack([world_panel(views[0], f"top view{frame} (x right, y up)", snap),
+                        world_panel(views[1], f"side view{frame} (x right, z up)", snap)])
     lines = status_lines(snap, now)[:STATUS_LINES]
     bar = np.full((24 * STATUS_LINES + 16, top.shape[1], 3), 255, np.uint8)
     for i, (s, col) in enumerate(lines):
@@ -309,10 +326,12 @@ def fetch_calibration(session, timeout_s: float = 1.0) -> Calibration | None:  #
 
 
 def record(session, duration_s: float | None, out: Path, fps: float,  # type: ignore[no-untyped-def]
-           stop: threading.Event | None = None) -> dict[str, int]:
+           stop: threading.Event | None = None, base: BasePose | None = None) -> dict[str, int]:
     """Subscribe, write one composite per 1/fps to ``out`` (mp4v) until ``duration_s`` passed (None:
-    until ``stop`` is set), then the last composite as a PNG beside it."""
+    until ``stop`` is set), then the last composite as a PNG beside it. ``base``: the robot base pose the
+    plan views are drawn round."""
     col = Collector()
+    views = plan_views(base)
 
     def handler(cls: type[WireModel], attr: str):  # type: ignore[no-untyped-def]
         return lambda sample: col.handle(str(sample.key_expr), sample.payload.to_bytes(), cls, attr)
@@ -344,7 +363,7 @@ def record(session, duration_s: float | None, out: Path, fps: float,  # type: ig
             k = ticker.wait(stop)
             if k is None:
                 break
-            img = render_composite(col.snapshot())
+            img = render_composite(col.snapshot(), views=views)
             if writer is None:
                 writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (img.shape[1], img.shape[0]))
                 if not writer.isOpened():
@@ -382,7 +401,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="video file (a .png of the last composite is written beside it)")
     p.add_argument("--fps", type=float, default=12.5, help="composites per second")
     p.add_argument("--zenoh-connect", default=None, help="router endpoint(s), comma-separated")
+    p.add_argument("--robot-base", default=os.environ.get("HRC_SHIELD_ROBOT_BASE", IDENTITY_SPEC),
+                   help="the robot base's pose in the world, 'x y z roll pitch yaw' (default: the shield's "
+                        "HRC_SHIELD_ROBOT_BASE): the plan views are drawn in the base frame")
     ns = p.parse_args(argv)
+    base = parse_base_pose(ns.robot_base)
     setup_logging("render_run")
     zc = ZenohConfig() if ns.zenoh_connect is None else ZenohConfig(connect=ns.zenoh_connect)
     stop = threading.Event()
@@ -390,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())  # finish the video file cleanly
     session = open_session(zc)
     try:
-        stats = record(session, ns.duration, ns.out, ns.fps, stop)
+        stats = record(session, ns.duration, ns.out, ns.fps, stop, base)
     finally:
         session.close()
     log.info("wrote %s and %s: %s", ns.out, ns.out.with_suffix(".png"), stats)

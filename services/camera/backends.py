@@ -10,7 +10,7 @@ import numpy as np
 from services.camera.calibration_file import load_calibration
 from services.camera.config import CameraSettings
 from services.camera.render import CellRenderer
-from services.camera.rig import PinholeCamera, sim_rig
+from services.camera.rig import PinholeCamera, placed, sim_rig
 from services.camera.simulation.scene import Scene, build_scene
 from services.camera.simulation.truth import sim_truth
 from services.camera.sources import VideoCaptureSource
@@ -44,20 +44,22 @@ class SimBackend:
     exhausted = False
 
     def __init__(self, s: CameraSettings) -> None:
-        self.cameras = sim_rig(list(s.cams), s.width, s.height, s.cam_distance_m, s.cam_height_m,
-                               s.cam_separation_deg, s.focal_px, s.distortion)
+        self.base = s.base_pose()  # the cell (robot, people's scripts, rig, floor) is placed at the robot base
+        self.cameras = [placed(c, self.base) for c in sim_rig(list(s.cams), s.width, s.height, s.cam_distance_m,
+                                                              s.cam_height_m, s.cam_separation_deg, s.focal_px,
+                                                              s.distortion)]
         self.scene: Scene = build_scene(
             s.scenario, s.seed, list(s.human_ids) or None, h36m_dir=s.h36m_dir, h36m_subject=s.h36m_subject,
             h36m_action=s.h36m_action, h36m_subaction=s.h36m_subaction,
             h36m_place_xy=(s.h36m_place_x, s.h36m_place_y), h36m_yaw_deg=s.h36m_yaw_deg)
-        self.renderers = [CellRenderer(c) for c in self.cameras] if s.render else []
+        self.renderers = [CellRenderer(c, base=self.base) for c in self.cameras] if s.render else []
         self.renders = bool(self.renderers)
         self.publish_truth = s.publish_truth
 
     def capture(self, k: int, period: float) -> Tick:
         """The scene at scene time k * period (deterministic per tick index), stamped now."""
         stamp = time.time()
-        poses = self.scene.poses_at(k * period)
+        poses = {h: self.base.to_world(j) for h, j in self.scene.poses_at(k * period).items()}
         truths = [sim_truth(h, self.scene.name, j, self.cameras, k, stamp) for h, j in poses.items()] \
             if self.publish_truth else []
         return Tick(stamp, None, truths, source="simulated", people=list(poses.values()))

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from services.camera.rig import MIN_DEPTH_M, PinholeCamera
+from shared.base_pose import IDENTITY_SPEC, BasePose, parse_base_pose
 from shared.joints import JOINT_INDEX as J
 
 # (joint a, joint b, radius m, BGR colour): left limbs blue-ish, right limbs orange-ish.
@@ -39,8 +40,10 @@ class CellRenderer:
     once; each frame copies it and paints the people."""
 
     def __init__(self, camera: PinholeCamera, grid_step: float = 0.5,
-                 extent: tuple[float, float, float, float] = (-1.5, 4.5, -3.0, 3.0)) -> None:
-        self.camera = camera
+                 extent: tuple[float, float, float, float] = (-1.5, 4.5, -3.0, 3.0),
+                 base: BasePose | None = None) -> None:
+        self.camera = camera  # in the world; the floor grid and base mark are drawn in the cell frame at ``base``
+        self.base = base or parse_base_pose(IDENTITY_SPEC)
         self.f = float(camera.K[0, 0])
         self.background = self._background(grid_step, extent)
 
@@ -65,19 +68,22 @@ class CellRenderer:
         if len(run) >= 2:
             cv2.polylines(img, [np.array(run, np.int32)], False, color, thick, _AA, _SHIFT)
 
+    def _cell_polyline(self, img: np.ndarray, pts_cell: np.ndarray, color: tuple[int, int, int], thick: int) -> None:
+        self._polyline(img, self.base.to_world(pts_cell), color, thick)
+
     def _background(self, step: float, extent: tuple[float, float, float, float]) -> np.ndarray:
         c = self.camera
         img = np.full((c.height, c.width, 3), _BG, np.uint8)
         x0, x1, y0, y1 = extent
         s = np.linspace(0.0, 1.0, 40)
         for x in np.arange(x0, x1 + 1e-9, step):
-            self._polyline(img, np.stack([np.full_like(s, x), y0 + (y1 - y0) * s, np.zeros_like(s)], 1), _GRID, 1)
+            self._cell_polyline(img, np.stack([np.full_like(s, x), y0 + (y1 - y0) * s, np.zeros_like(s)], 1), _GRID, 1)
         for y in np.arange(y0, y1 + 1e-9, step):
-            self._polyline(img, np.stack([x0 + (x1 - x0) * s, np.full_like(s, y), np.zeros_like(s)], 1), _GRID, 1)
-        # Robot base: a dark ring of 0.2 m radius at the world origin, and the x axis in red.
+            self._cell_polyline(img, np.stack([x0 + (x1 - x0) * s, np.full_like(s, y), np.zeros_like(s)], 1), _GRID, 1)
+        # Robot base: a dark ring of 0.2 m radius round the base origin, and its x axis in red.
         a = np.linspace(0, 2 * np.pi, 48)
-        self._polyline(img, np.stack([0.2 * np.cos(a), 0.2 * np.sin(a), np.zeros_like(a)], 1), (60, 60, 60), 2)
-        self._polyline(img, np.stack([0.5 * s, 0 * s, 0 * s], 1), (40, 40, 200), 2)
+        self._cell_polyline(img, np.stack([0.2 * np.cos(a), 0.2 * np.sin(a), np.zeros_like(a)], 1), (60, 60, 60), 2)
+        self._cell_polyline(img, np.stack([0.5 * s, 0 * s, 0 * s], 1), (40, 40, 200), 2)
         return img
 
     def render(self, people: list[np.ndarray]) -> np.ndarray:

@@ -1,7 +1,8 @@
 """Calibrated pinhole cameras (OpenCV conventions) and the simulator's default two-camera rig.
 
 x_cam = R x_world + t; camera axes x right, y down, z forward; pixels by ``cv2.projectPoints``
-(distortion included). The world is the robot base frame, z up.
+(distortion included). The simulator's rig is built in its cell frame (the robot base, z up) and placed in the
+world with :func:`placed`.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from shared.base_pose import BasePose
 from shared.messages import Calibration, CameraModel
 
 MIN_DEPTH_M = 0.05  # points closer than this in front of the lens are not "in view"
@@ -98,6 +100,15 @@ def sim_rig(cams: list[str], width: int = 640, height: int = 480, distance_m: fl
         pos[2] = height_m
         out.append(look_at(cam, pos, LOOK_AT, focal_px, width, height, MILD_DISTORTION if distortion else None))
     return out
+
+
+def placed(camera: PinholeCamera, base: BasePose) -> PinholeCamera:
+    """The camera of a cell whose frame sits at ``base`` in the world: x_cam = R x_cell + t with
+    x_cell = R_b^T (x_world - o) gives R' = R R_b^T, t' = t - R' o."""
+    if base.is_identity:
+        return camera
+    r = camera.R @ base.rotation.T
+    return PinholeCamera(camera.cam, camera.width, camera.height, camera.K, camera.dist, r, camera.t - r @ base.origin)
 
 
 def calibration(cameras: list[PinholeCamera], stamp: float | None = None) -> Calibration:

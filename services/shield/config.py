@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from services.shield.base_frame import IDENTITY_SPEC, BasePose, parse_base_pose
+from shared.base_pose import IDENTITY_SPEC, BasePose, parse_base_pose
 from shared.config import CsvList
 from shared.reachability import DEPLOYMENT_SPEED
 

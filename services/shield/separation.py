@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.shield.base_frame import BasePose
 from services.shield.workspace import RobotCapsules
+from shared.base_pose import BasePose
 from shared.capsules import pairwise_capsule_clearance
 from shared.messages import Occupancy
 from shared.reachability import interval_cover

@@ -12,8 +12,7 @@ from services.camera.simulation.truth import sim_truth
 from shared import keys
 from shared.codec import encode
 from shared.messages import Frame, Occupancy, Pose3D, ShieldStatus
-from tools.render_run import (PANEL, POSE_COL, SIDE, STATE_COL, TOP, VIEW, Collector, Snapshot,
-                              render_composite)
+from tools.render_run import PANEL, POSE_COL, SIDE, STATE_COL, TOP, VIEW, Collector, Snapshot, render_composite
 
 NOW = time.time()
 
@@ -129,3 +128,23 @@ def test_record_over_a_router_writes_video_and_png(client_factory, tmp_path) -> 
     assert ok and first.shape[1] == 2 * PANEL[0] and n == stats["video_frames"]
     png = cv2.imread(str(out.with_suffix(".png")))
     assert png is not None and png.shape == first.shape
+
+
+def test_plan_views_are_drawn_in_the_robot_base_frame() -> None:
+    """The same cell moved in the world by the robot base pose draws the same plan views (titles aside)."""
+    from shared.base_pose import parse_base_pose
+    from tools.render_run import plan_views
+
+    base = parse_base_pose("1.0 0.5 0 0 0 1.57")
+    snap = messages()
+    w = base.to_world
+    moved = Snapshot(
+        truths={h: t.model_copy(update={"joints": w(t.joints)}) for h, t in snap.truths.items()},
+        poses={h: p.model_copy(update={"joints": w(p.joints)}) for h, p in snap.poses.items()},
+        occupancy={h: o.model_copy(update={"centers": w(o.centers)}) for h, o in snap.occupancy.items()},
+        status={r: s.model_copy(update={"link_a": w(s.link_a), "link_b": w(s.link_b)}) for r, s in snap.status.items()})
+    plain = Snapshot(truths=snap.truths, poses=snap.poses, occupancy=snap.occupancy, status=snap.status)
+    below_titles = slice(PANEL[1] + 30, PANEL[1] + VIEW[1])
+    ref = render_composite(plain, now=NOW)[below_titles]
+    assert np.abs(render_composite(moved, now=NOW, views=plan_views(base))[below_titles].astype(int) - ref).max() <= 1
+    assert np.abs(render_composite(moved, now=NOW)[below_titles].astype(int) - ref).mean() > 1  # world axes differ

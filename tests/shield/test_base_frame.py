@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from services.shield.base_frame import parse_base_pose, rotation_rpy
 from services.shield.braking import PathState
 from services.shield.cell import build_cell
 from services.shield.config import ShieldSettings
 from services.shield.decision import decide, decide_verified
 from services.shield.service import Tick, make_status
 from services.shield.workspace import RobotCapsules, parse_workspace
+from shared.base_pose import parse_base_pose, rotation_rpy
 from shared.messages import Occupancy
 from shared.metrics import CycleTimer
 from tests.shield.factory import person_occupancy, stream

@@ -1,5 +1,6 @@
 """The simulated stereo scene (a simulator, named as such): procedural humans doing scripted HRC
-scenarios, or replayed Human3.6M motion, placed in the robot cell (world = robot base frame, z up)."""
+scenarios, or replayed Human3.6M motion, in the robot cell (cell frame = robot base frame, z up; the camera
+service's SimBackend places the cell in the world at its robot_base)."""
 from services.camera.simulation.scenario import SCENARIOS, HumanScript, Phase, Scenario, get_scenario
 from services.camera.simulation.scene import Scene, SimHuman, build_scene
 

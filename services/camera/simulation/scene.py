@@ -13,7 +13,7 @@ from services.camera.simulation.scripted import ScriptedMotion
 
 
 class Motion(Protocol):
-    """Anything with a deterministic pose over time: [13, 3] m, world frame (robot base, z up)."""
+    """Anything with a deterministic pose over time: [13, 3] m, cell frame (robot base, z up)."""
 
     name: str
     period: float

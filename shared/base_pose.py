@@ -1,10 +1,10 @@
-"""Where the robot stands in the world frame: the shield checks separation in the robot's base frame.
+"""Where the robot stands in the world frame (the calibration's, docs/wire.md): one rigid pose, two users.
 
-Why: the world frame of the wire (docs/wire.md) is whatever the camera calibration made it (a board on the
-table, a camera), while the robot's kinematics, its workspace envelope and its path are expressed in its base
-frame, and a cell may hold several robots, each with its own shield. Each person's sets are moved into the
-base frame (a rigid motion keeps every radius); the robot's capsules go back to the world frame for the
-status, so viewers draw robot and people in one frame.
+The shield checks separation in the robot's base frame, where its kinematics, workspace envelope and path
+live: each person's sets are moved into the base frame (a rigid motion keeps every radius) and the robot's
+capsules go back to the world frame for the status, so viewers draw robot and people in one frame. The camera
+simulator builds its cell (people's scripts, camera rig, floor and base mark) around the robot and places that
+cell in the world with the same pose, so a simulated run exercises the frame handling a real rig needs.
 
 The pose follows the URDF ``<origin xyz rpy>`` convention: the base origin at (x, y, z) in the world (m) and
 R_world_base = Rz(yaw) Ry(pitch) Rx(roll) (rad, fixed axes)."""
