@@ -12,8 +12,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Annotated
 
 import numpy as np
+from pydantic import AfterValidator
 
 from shared.config import parse_floats
 
@@ -62,3 +64,15 @@ def parse_base_pose(spec: str) -> BasePose:
     origin = np.array(vals[:3])
     origin.setflags(write=False)
     return BasePose(rot, origin, not any(vals))
+
+
+WORLD_ORIGIN = parse_base_pose(IDENTITY_SPEC)  # the default placement: base frame = world frame
+
+
+def _checked_spec(spec: str) -> str:
+    parse_base_pose(spec)  # a malformed pose is refused when the settings load, with the expected form
+    return spec
+
+
+# A settings field holding a base pose spec ('x y z roll pitch yaw'), validated at load.
+BasePoseSpec = Annotated[str, AfterValidator(_checked_spec)]

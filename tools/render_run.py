@@ -26,7 +26,7 @@ import numpy as np
 from services.camera.rig import PinholeCamera
 from services.camera.ticker import RateTicker
 from shared import keys
-from shared.base_pose import IDENTITY_SPEC, BasePose, parse_base_pose
+from shared.base_pose import IDENTITY_SPEC, WORLD_ORIGIN, BasePose, parse_base_pose
 from shared.codec import decode
 from shared.errors import WireError
 from shared.joints import JOINT_INDEX as J
@@ -135,9 +135,9 @@ class OrthoView:
     show the cell the same way wherever the calibration put the robot."""
 
     def __init__(self, axes: tuple[int, int], lo: tuple[float, float], hi: tuple[float, float],
-                 size: tuple[int, int] = VIEW, base: BasePose | None = None) -> None:
+                 size: tuple[int, int] = VIEW, base: BasePose = WORLD_ORIGIN) -> None:
         self.axes = axes
-        self.base = base or parse_base_pose(IDENTITY_SPEC)
+        self.base = base
         self.size = size
         self.scale = min(size[0] / (hi[0] - lo[0]), size[1] / (hi[1] - lo[1]))
         self.lo = np.array(lo, float)
@@ -173,7 +173,7 @@ class OrthoView:
 
 
 # Both views span x in [-1.5, 5] m (robot at 0, people start ~3-4 m out) at the panel's aspect.
-def plan_views(base: BasePose | None = None) -> tuple[OrthoView, OrthoView]:
+def plan_views(base: BasePose = WORLD_ORIGIN) -> tuple[OrthoView, OrthoView]:
     """The top (x-y) and side (x-z) views of the cell round the robot at ``base`` (default: the world origin)."""
     return (OrthoView((0, 1), (-1.5, -2.03), (5.0, 2.03), base=base),
             OrthoView((0, 2), (-1.5, -0.2), (5.0, 3.86), base=base))
@@ -326,7 +326,7 @@ def fetch_calibration(session, timeout_s: float = 1.0) -> Calibration | None:  #
 
 
 def record(session, duration_s: float | None, out: Path, fps: float,  # type: ignore[no-untyped-def]
-           stop: threading.Event | None = None, base: BasePose | None = None) -> dict[str, int]:
+           stop: threading.Event | None = None, base: BasePose = WORLD_ORIGIN) -> dict[str, int]:
     """Subscribe, write one composite per 1/fps to ``out`` (mp4v) until ``duration_s`` passed (None:
     until ``stop`` is set), then the last composite as a PNG beside it. ``base``: the robot base pose the
     plan views are drawn round."""

@@ -14,6 +14,7 @@ from services.camera.rig import PinholeCamera, placed, sim_rig
 from services.camera.simulation.scene import Scene, build_scene
 from services.camera.simulation.truth import sim_truth
 from services.camera.sources import VideoCaptureSource
+from shared.base_pose import parse_base_pose
 from shared.messages import SimTruth
 
 
@@ -44,7 +45,8 @@ class SimBackend:
     exhausted = False
 
     def __init__(self, s: CameraSettings) -> None:
-        self.base = s.base_pose()  # the cell (robot, people's scripts, rig, floor) is placed at the robot base
+        # The cell (robot, people's scripts, rig, floor) is built round the robot and placed at its base pose.
+        self.base = parse_base_pose(s.robot_base)
         self.cameras = [placed(c, self.base) for c in sim_rig(list(s.cams), s.width, s.height, s.cam_distance_m,
                                                               s.cam_height_m, s.cam_separation_deg, s.focal_px,
                                                               s.distortion)]

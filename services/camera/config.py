@@ -3,11 +3,11 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services.camera.simulation.scenario import SCENARIOS
-from shared.base_pose import IDENTITY_SPEC, BasePose, parse_base_pose
+from shared.base_pose import IDENTITY_SPEC, BasePoseSpec
 from shared.config import CsvList
 
 
@@ -31,9 +31,9 @@ class CameraSettings(BaseSettings):
     cam_distance_m: float = Field(3.6, gt=0.5, description="sim cameras' distance from the cell centre")
     cam_height_m: float = Field(2.4, gt=0.0, description="sim cameras' height")
     cam_separation_deg: float = Field(70.0, ge=10.0, le=170.0, description="angle between the sim cameras")
-    robot_base: str = Field(IDENTITY_SPEC, description="sim: where the simulated cell's robot stands in the world "
-                            "(calibration) frame, 'x y z roll pitch yaw' (m, rad, as the shield's robot_base): "
-                            "people's scripts, cameras and floor are built round the robot and placed with it")
+    robot_base: BasePoseSpec = Field(IDENTITY_SPEC, description="sim: where the simulated cell's robot stands in the "
+                                     "world (calibration) frame, 'x y z roll pitch yaw' (m, rad, as the shield's "
+                                     "robot_base): people's scripts, cameras and floor are built round the robot")
     render: bool = Field(True, description="render and publish sim images (off: truth only, for benchmarks)")
     publish_truth: bool = Field(True, description="publish the simulator truth (hrc/sim/<human>/truth)")
     h36m_dir: str = Field("", description="Human3.6M folder: replay a recorded motion instead of the script")
@@ -50,15 +50,6 @@ class CameraSettings(BaseSettings):
     device_indices: CsvList = Field(default_factory=lambda: ["0", "1"], description="VideoCapture device indices")
     files: CsvList = Field(default_factory=list, description="two video files (one per camera, calibration order)")
     files_loop: bool = Field(True, description="rewind the video files at their end")
-
-    @field_validator("robot_base")
-    @classmethod
-    def _base_pose(cls, v: str) -> str:
-        parse_base_pose(v)  # a malformed pose is refused at start-up, with the expected form
-        return v
-
-    def base_pose(self) -> BasePose:
-        return parse_base_pose(self.robot_base)
 
     @model_validator(mode="after")
     def _check(self) -> "CameraSettings":

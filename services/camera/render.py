@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from services.camera.rig import MIN_DEPTH_M, PinholeCamera
-from shared.base_pose import IDENTITY_SPEC, BasePose, parse_base_pose
+from shared.base_pose import WORLD_ORIGIN, BasePose
 from shared.joints import JOINT_INDEX as J
 
 # (joint a, joint b, radius m, BGR colour): left limbs blue-ish, right limbs orange-ish.
@@ -41,9 +41,9 @@ class CellRenderer:
 
     def __init__(self, camera: PinholeCamera, grid_step: float = 0.5,
                  extent: tuple[float, float, float, float] = (-1.5, 4.5, -3.0, 3.0),
-                 base: BasePose | None = None) -> None:
+                 base: BasePose = WORLD_ORIGIN) -> None:
         self.camera = camera  # in the world; the floor grid and base mark are drawn in the cell frame at ``base``
-        self.base = base or parse_base_pose(IDENTITY_SPEC)
+        self.base = base
         self.f = float(camera.K[0, 0])
         self.background = self._background(grid_step, extent)
 

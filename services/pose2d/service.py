@@ -94,15 +94,18 @@ def initial_uncertainty(settings: Pose2DSettings, source: str, log: logging.Logg
         return fixed
     path = Path(settings.uncertainty_path)
     online = settings.cross_view == "calibrate"
-    model = load_uncertainty(path) if path.is_file() or not online else None  # 'artefact': a missing file is an error
-    if model is None or model.detector_source != source:
-        if online:
+    if not online:  # 'artefact': a missing or malformed file, or one for another detector, is an error
+        model = load_uncertainty(path)
+        if model.detector_source != source:
+            raise ValueError(f"uncertainty artefact {path} was calibrated for detector "
+                             f"{model.detector_source!r}, the backend is {source!r}: calibrate this detector")
+    else:  # 'calibrate' starts from the artefact when one fits this backend
+        loaded = load_uncertainty(path) if path.is_file() else None
+        if loaded is None or loaded.detector_source != source:
             log.warning("cross-view calibration: no uncertainty artefact for detector %r at %s, so the first %d "
                         "frames use the raw detector sigma", source, path, settings.calibrate_frames)
             return fixed
-        assert model is not None  # 'artefact' loads (or raises) whether or not the file is there
-        raise ValueError(f"uncertainty artefact {path} was calibrated for detector "
-                         f"{model.detector_source!r}, the backend is {source!r}: calibrate this detector")
+        model = loaded
     log.info("uncertainty artefact %s (%s): sigma scale %s%s", path, model.description, model.summary(),
              f"; online calibration replaces it after {settings.calibrate_frames} frames" if online else "")
     return model

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from shared.base_pose import IDENTITY_SPEC, BasePose, parse_base_pose
+from shared.base_pose import IDENTITY_SPEC, BasePose, BasePoseSpec, parse_base_pose
 from shared.config import CsvList
 from shared.reachability import DEPLOYMENT_SPEED
 
@@ -26,9 +26,9 @@ class ShieldSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="HRC_SHIELD_", extra="ignore")
 
     robot: str = Field("panda", description="robot id in hrc/shield/<robot>/...")
-    robot_base: str = Field(IDENTITY_SPEC, description="the robot base's pose in the world (calibration) frame, "
-                            "'x y z roll pitch yaw' (m, rad; URDF origin: R = Rz(yaw) Ry(pitch) Rx(roll)); the "
-                            "default puts the base at the world origin, axes aligned")
+    robot_base: BasePoseSpec = Field(IDENTITY_SPEC, description="the robot base's pose in the world (calibration) "
+                                     "frame, 'x y z roll pitch yaw' (m, rad; URDF origin: R = Rz(yaw) Ry(pitch) "
+                                     "Rx(roll)); the default puts the base at the world origin, axes aligned")
     cycle_s: float = Field(0.010, gt=0.0, le=0.1, description="shield cycle period (s)")
     v_human: float = Field(DEPLOYMENT_SPEED, gt=0.0, description="human speed bound (m/s) for set growth")
     max_data_age_s: float = Field(0.2, gt=0.0, description="occupancy older than this (capture stamp) is stale")
@@ -69,12 +69,6 @@ class ShieldSettings(BaseSettings):
     sp_intrusion_m: float = Field(0.2, ge=0.0, description="C: intrusion distance (m)")
     sp_sensing_uncertainty_m: float = Field(0.05, ge=0.0, description="Z_d: sensing uncertainty (m)")
     sp_robot_uncertainty_m: float = Field(0.02, ge=0.0, description="Z_r: robot position uncertainty (m)")
-
-    @field_validator("robot_base")
-    @classmethod
-    def _base_pose(cls, v: str) -> str:
-        parse_base_pose(v)  # refuse a malformed pose at start-up, with the expected form
-        return v
 
     @model_validator(mode="after")
     def _check(self) -> "ShieldSettings":
