@@ -398,6 +398,16 @@ def build_basis(model: ReducedModel, batches: Sequence[Batch], *, k: int, s: int
 
 
 # --------------------------------------------------------------------------- scoring
+@dataclass(frozen=True)
+class _FactorGroup:
+    """Parameter blocks scored by one product: their kind, names, A laid out for it, rows R per block."""
+
+    kind: str
+    names: tuple[str, ...]
+    a: torch.Tensor
+    rows: int
+
+
 class SluScorer:
     """Scores inputs against a basis. ``paper`` uses the folded A = S^T U_S (fast, exact)."""
 
@@ -418,12 +428,56 @@ class SluScorer:
         self._factored = getattr(model, "factors", None) is not None
         self._blocks_cr = {n: b.permute(1, 0, 2).reshape(b.shape[1], -1).contiguous()
                            for n, b in self._blocks.items() if b.dim() == 3}
+        self._groups: list[_FactorGroup] = []
+        self._groups_key: tuple[tuple[str, str], ...] | None = None
 
     def score_factors(self, factors: dict[str, Factor]) -> torch.Tensor:
-        """The paper's score [B] from J in factored form: sum_o ||J_o||^2 - ||J_o A||^2."""
-        total = sum(factors[n].sqnorm() for n in self.table.names)
-        proj = sum(factors[n].project(self._blocks[n], self._blocks_cr.get(n)) for n in self.table.names)
-        return (total - proj.square().sum(-1)).sum(-1)
+        """The paper's score [B] from J in factored form: sum_o ||J_o||^2 - ||J_o A||^2.
+
+        Blocks of one kind and shape are scored together (one GEMM per group instead of one per block):
+        online, with one window, the per-op dispatch cost is what the 16 small products spend."""
+        groups = self._grouping(factors)
+        total: torch.Tensor | float = 0.0
+        proj: torch.Tensor | float = 0.0
+        for grp in groups:
+            fs = [factors[n] for n in grp.names]
+            a = torch.cat([f.a.reshape(*f.a.shape[:2], -1) for f in fs], -1)  # [B, t, sum R]
+            if grp.kind == "dense":
+                total = total + a.square().sum(-1)
+                proj = proj + a @ grp.a
+                continue
+            bsz, t = a.shape[:2]
+            if grp.kind == "outer":  # J_g A_g = a_g (b_g A_g^cr): one batched GEMM over the group
+                bs = torch.stack([f.b for f in fs])  # [G, B, C]
+                total = total + (a.square().reshape(bsz, t, len(fs), -1).sum(-1)
+                                 * bs.square().sum(-1).transpose(0, 1)[:, None]).sum(-1)
+                inner = torch.bmm(bs, grp.a).reshape(len(fs), bsz, grp.rows, -1)  # [G, B, R, m]
+                proj = proj + a @ inner.transpose(0, 1).reshape(bsz, len(fs) * grp.rows, -1)
+                continue
+            bs = torch.cat([f.b for f in fs], 1)  # rowscale: [B, G R, C]
+            total = total + (a.square() @ bs.square().sum(-1).unsqueeze(-1)).squeeze(-1)
+            proj = proj + a @ torch.bmm(bs.transpose(0, 1), grp.a).transpose(0, 1)
+        return (total - proj.square().sum(-1)).sum(-1)  # type: ignore[union-attr]
+
+    def _grouping(self, factors: dict[str, Factor]) -> list[_FactorGroup]:
+        """Groups of blocks with one kind and shape, their A slices laid out for one GEMM (cached)."""
+        key = tuple((n, factors[n].kind) for n in self.table.names)
+        if self._groups_key != key:
+            by: dict[tuple[Any, ...], list[str]] = {}
+            for n, kind in key:
+                shape = tuple(self._blocks[n].shape[:-1]) if kind != "dense" else ()
+                by.setdefault((kind, shape), []).append(n)
+            groups = []
+            for (kind, shape), names in by.items():
+                if kind == "dense":
+                    a = torch.cat([self._blocks[n].reshape(-1, self.a.shape[1]) for n in names])
+                elif kind == "outer":
+                    a = torch.stack([self._blocks_cr[n] for n in names])  # [G, C, R m]
+                else:
+                    a = torch.cat([self._blocks[n] for n in names])  # [G R, C, m]
+                groups.append(_FactorGroup(kind, tuple(names), a.contiguous(), shape[0] if shape else 0))
+            self._groups, self._groups_key = groups, key
+        return self._groups
 
     def score_jacobian(self, jac: torch.Tensor, mode: str = "paper") -> torch.Tensor:
         """Scores [B] from J [B, t, p]."""

@@ -162,7 +162,10 @@ class MotionReducedModel:
         g = g.reshape(b, t, -1)
         w = g @ wo  # [B, t, d]: Wo^T g_o
         parts: dict[str, Factor] = {}
-        dh = xhat.new_zeros(b, t, xhat.shape[1], xhat.shape[2])
+        # d out / d h_n = c_n (w + W1^T (gelu'(pre_n) * q)) per token n; the LayerNorm affine only needs its
+        # sums over tokens (plain and weighted by xhat_n), so they are accumulated without forming it
+        d_gamma = xhat.new_zeros(b, t, xhat.shape[2])
+        d_beta = xhat.new_zeros(b, t, xhat.shape[2])
         h2_chunks = []
         for name, sl in (("mlp_low", slice(0, self.low)), ("mlp_high", slice(self.low, None))):
             hr, cr = h[:, sl], c[sl]
@@ -172,20 +175,22 @@ class MotionReducedModel:
             act = F.gelu(pre)
             gp = _gelu_grad(pre)
             h2_chunks.append(hr + F.linear(act, w2, b2))
-            abar = torch.einsum("n,bnk->bk", cr, act)
+            abar = cr @ act  # sum_n c_n act_n [B, hidden]
             q = w @ w2  # [B, t, hidden]: W2^T w_o
-            m_mat = torch.einsum("n,bnk,bnd->bkd", cr, gp, hr)
+            cgp = gp * cr[:, None]  # c_n gelu'(pre_n)
+            m_mat = cgp.transpose(1, 2) @ hr  # [B, hidden, d]
             parts[f"{name}.0.weight"] = Factor("rowscale", q, m_mat)
-            parts[f"{name}.0.bias"] = Factor("dense", q * torch.einsum("n,bnk->bk", cr, gp).unsqueeze(1))
+            parts[f"{name}.0.bias"] = Factor("dense", q * cgp.sum(1).unsqueeze(1))
             parts[f"{name}.2.weight"] = Factor("outer", w, abar)
             parts[f"{name}.2.bias"] = Factor("dense", w * cr.sum())
-            dh[:, :, sl] = cr[None, None, :, None] * (
-                w.unsqueeze(2) + torch.einsum("bok,bnk,kd->bond", q, gp, w1))
-        z = torch.einsum("n,bnd->bd", c, torch.cat(h2_chunks, 1))
+            xr = xhat[:, sl]
+            d_beta = d_beta + w * cr.sum() + parts[f"{name}.0.bias"].a @ w1
+            d_gamma = d_gamma + w * (cr @ xr).unsqueeze(1) + q @ (w1 * (cgp.transpose(1, 2) @ xr))
+        z = c @ torch.cat(h2_chunks, 1)  # [B, d]
         parts["out.weight"] = Factor("outer", g, z)
         parts["out.bias"] = Factor("dense", g * c.sum())
-        parts["norm.weight"] = Factor("dense", torch.einsum("bnd,bond->bod", xhat, dh))
-        parts["norm.bias"] = Factor("dense", dh.sum(2))
+        parts["norm.weight"] = Factor("dense", d_gamma)
+        parts["norm.bias"] = Factor("dense", d_beta)
         return parts
 
 
