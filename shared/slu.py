@@ -140,27 +140,6 @@ class Factor:
             return (self.a.unsqueeze(-1) * self.b[:, None, None, :]).reshape(bsz, t, -1)
         return (self.a.unsqueeze(-1) * self.b[:, None]).reshape(bsz, t, -1)
 
-    def sqnorm(self) -> torch.Tensor:
-        """||J_o||^2 of this block [B, t]."""
-        if self.kind == "dense":
-            return self.a.reshape(*self.a.shape[:2], -1).square().sum(-1)
-        if self.kind == "outer":
-            return self.a.square().sum(-1) * self.b.square().sum(-1)[:, None]
-        return torch.einsum("btr,br->bt", self.a.square(), self.b.square().sum(-1))
-
-    def project(self, a_blk: torch.Tensor, a_cr: torch.Tensor | None = None) -> torch.Tensor:
-        """J_blk A_blk [B, t, k'] with A_blk [n, k'] (dense) or [R, C, k'] (factored)."""
-        if self.kind == "dense":
-            return self.a.reshape(*self.a.shape[:2], -1) @ a_blk.reshape(-1, a_blk.shape[-1])
-        r, c, m = a_blk.shape
-        if self.kind == "outer":  # b @ A laid out [C, R m]: one GEMM
-            if a_cr is None:
-                a_cr = a_blk.permute(1, 0, 2).reshape(c, r * m)
-            inner = (self.b @ a_cr).reshape(-1, r, m)
-            return self.a @ inner
-        inner = torch.bmm(self.b.transpose(0, 1), a_blk).transpose(0, 1)  # [B, R, m], batched over rows
-        return self.a @ inner
-
 
 def jacobian(model: ReducedModel, batch: Batch) -> torch.Tensor:
     """J [B, t, p] per sample (analytic factors if the model has them, else vmap of jacrev)."""
@@ -426,8 +405,6 @@ class SluScorer:
         self._blocks = {n: self.a[o:o + math.prod(sh)].reshape(*sh, -1)
                         for n, sh, o in zip(table.names, table.shapes, table.offsets)}
         self._factored = getattr(model, "factors", None) is not None
-        self._blocks_cr = {n: b.permute(1, 0, 2).reshape(b.shape[1], -1).contiguous()
-                           for n, b in self._blocks.items() if b.dim() == 3}
         self._groups: list[_FactorGroup] = []
         self._groups_key: tuple[tuple[str, str], ...] | None = None
 
@@ -472,7 +449,8 @@ class SluScorer:
                 if kind == "dense":
                     a = torch.cat([self._blocks[n].reshape(-1, self.a.shape[1]) for n in names])
                 elif kind == "outer":
-                    a = torch.stack([self._blocks_cr[n] for n in names])  # [G, C, R m]
+                    a = torch.stack([self._blocks[n].permute(1, 0, 2).reshape(shape[1], -1)
+                                     for n in names])  # [G, C, R m]: b @ A per block is one GEMM
                 else:
                     a = torch.cat([self._blocks[n] for n in names])  # [G R, C, m]
                 groups.append(_FactorGroup(kind, tuple(names), a.contiguous(), shape[0] if shape else 0))
