@@ -29,6 +29,9 @@ from shared.zenoh_session import ZenohConfig, open_session
 
 Event = dict[str, Any]
 STREAMS = ("cmd", "occ", "pose", "frame", "alive")
+# Durations are differences of epoch stamps (float64 resolves ~0.2 us at today's epoch): a run that lasts
+# ``hold_s`` to within this counts as lasting it, so equal runs are not told apart by rounding.
+DURATION_EPS_S = 1e-6
 
 
 class Probe:
@@ -153,7 +156,7 @@ def first_moving(spans: Sequence[Span], after: float, hold_s: float) -> float | 
             continue  # a zero-length span (command void on arrival) is no movement
         if start is None:
             start = max(sp.t0, after)
-        if sp.t1 - start >= hold_s:
+        if sp.t1 - start >= hold_s - DURATION_EPS_S:
             return start
     return None
 

@@ -64,6 +64,8 @@ def _oracle_moving(cmds: list[dict], after: float, need: int, end: float) -> flo
 @settings(max_examples=150, deadline=None)
 @given(commands, st.floats(0.0, 0.5), st.floats(0.0, 0.1))
 @example(_build([(0.03515625, "CONTINUE", 0.0011612860908653546)]), 0.005, 0.0)  # 1 ms span on a rounded grid point
+@example(_build([(0.03125, "CONTINUE", 0.007291314885830881)] * 2), 0.0, 0.007)  # two runs of exactly hold_s; the
+# first lasts 0.038 - 0.031 = 0.00699999... s in float64 and used to be passed over for the second
 def test_first_moving_matches_brute_force(cmds: list[dict], after: float, hold: float) -> None:
     end = cmds[-1]["t"] + 0.1
     got = first_moving(timeline(cmds, end), after, hold)
