@@ -274,7 +274,7 @@ def detector_latencies(model_path: Path, basis_path: Path, lp: np.ndarray, lc: n
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", type=Path, default=Path(os.environ.get("HRC_MOTION_MODEL") or DEFAULT_MODEL_PATH))
+    ap.add_argument("--model", type=Path, default=Path(os.environ.get("HRC_MOTION_MODEL_PATH") or DEFAULT_MODEL_PATH))
     ap.add_argument("--basis", type=Path, default=DEFAULT_BASIS_PATH)
     ap.add_argument("--n-test", type=int, default=1000, help="S5 windows per set (seeded subsample)")
     ap.add_argument("--n-cal", type=int, default=N_CAL, help="S11 calibration windows")

@@ -124,7 +124,7 @@ def run_nreq(n_req: int, seqs: list[tuple[np.ndarray, list[bytes]]], predictor: 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", type=Path, default=Path(os.environ.get("HRC_MOTION_MODEL") or DEFAULT_MODEL_PATH))
+    ap.add_argument("--model", type=Path, default=Path(os.environ.get("HRC_MOTION_MODEL_PATH") or DEFAULT_MODEL_PATH))
     ap.add_argument("--basis", type=Path, default=DEFAULT_BASIS_PATH)
     ap.add_argument("--frames-per-seq", type=int, default=300, help="first frames of each S5 sequence (0 = all)")
     ap.add_argument("--seed", type=int, default=0)

@@ -7,10 +7,13 @@ them) < CLI flags (``--field-name``). Zenoh connection settings are shared by ev
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import math
+import os
 import re
 import typing
+from collections.abc import Mapping
 from typing import Any, TypeVar
 
 from pydantic import BeforeValidator
@@ -53,10 +56,12 @@ def _flag(name: str, prefix: str) -> str:
 def add_flags(parser: argparse.ArgumentParser, cls: type[BaseSettings], prefix: str = "") -> None:
     """One ``--flag`` per field; values are strings (lists: comma-separated) that pydantic coerces."""
     group = parser.add_argument_group(cls.__name__)
+    env = str(cls.model_config.get("env_prefix") or "").upper()
     for name, field in cls.model_fields.items():
         ann = field.annotation
         origin = typing.get_origin(ann)
-        help_ = ((field.description or "") + f" (default: {field.default!r})").replace("%", "%%")
+        where = f"env {env}{name.upper()}, " if env else ""
+        help_ = ((field.description or "") + f" ({where}default: {field.default!r})").replace("%", "%%")
         if ann is bool:
             group.add_argument(_flag(name, prefix), dest=prefix + name, default=None,
                                type=lambda s: s.lower() in ("1", "true", "yes", "on"), help=help_)
@@ -75,6 +80,24 @@ def from_args(cls: type[S], ns: argparse.Namespace, prefix: str = "") -> S:
         if val is not None:
             given[name] = val
     return cls(**given)
+
+
+def unknown_env_vars(cls: type[BaseSettings], environ: Mapping[str, str] | None = None) -> list[str]:
+    """Environment variables in ``cls``'s namespace (its ``env_prefix``) that name none of its settings,
+    each with a hint: pydantic-settings ignores them, so a misspelt ``HRC_SHIELD_ROBOT_BASE`` would run
+    the shield with the default base pose without a word. Names compare case-insensitively, as the
+    settings read them."""
+    prefix = str(cls.model_config.get("env_prefix") or "").upper()
+    if not prefix:
+        return []
+    known = {prefix + name.upper() for name in cls.model_fields}
+    out = []
+    for var in sorted(os.environ if environ is None else environ):
+        up = var.upper()
+        if up.startswith(prefix) and up not in known:
+            close = sorted(k for k in known if k.startswith(up)) or difflib.get_close_matches(up, sorted(known), n=1)
+            out.append(f"{var} (did you mean {close[0]}?)" if close else var)
+    return out
 
 
 def dump(settings: BaseSettings) -> str:

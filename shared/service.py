@@ -19,7 +19,7 @@ from typing import Generic, TypeVar
 import zenoh
 from pydantic_settings import BaseSettings
 
-from shared.config import add_flags, dump, from_args
+from shared.config import add_flags, dump, from_args, unknown_env_vars
 from shared.liveliness import declare_alive
 from shared.logs import setup_logging
 from shared.metrics import Counters
@@ -63,6 +63,10 @@ def parse(service: str, settings_cls: type[S], argv: Sequence[str] | None) -> tu
     add_flags(parser, settings_cls)
     add_flags(parser, ZenohConfig, prefix="zenoh-")
     ns = parser.parse_args(argv)
+    unknown = unknown_env_vars(settings_cls) + unknown_env_vars(ZenohConfig)
+    if unknown:  # refused, not ignored: a misspelt setting would otherwise run on its default
+        parser.error(f"environment variables that name no {service} or zenoh setting: {', '.join(unknown)} "
+                     "(settings and their variables: --help)")
     # add_flags uses dest=prefix+name with '-' prefix chars; map zenoh ones back.
     zcfg = ZenohConfig(**{n: getattr(ns, "zenoh-" + n) for n in ZenohConfig.model_fields
                           if getattr(ns, "zenoh-" + n, None) is not None})

@@ -93,13 +93,13 @@ def load_predictor(
 ) -> LearnedPredictor:
     """The motion service's default predictor: ``models/motion_deployment_j13.pt``.
 
-    ``path`` may also come from env var ``HRC_MOTION_MODEL``.
+    ``path`` may also come from env var ``HRC_MOTION_MODEL_PATH``.
     """
     torch.set_num_threads(int(os.environ.get("HRC_TORCH_THREADS", "1")))
-    chosen = Path(path or os.environ.get("HRC_MOTION_MODEL") or DEFAULT_MODEL_PATH)
+    chosen = Path(path or os.environ.get("HRC_MOTION_MODEL_PATH") or DEFAULT_MODEL_PATH)
     if not chosen.is_file():
         raise FileNotFoundError(
-            f"motion model {chosen} not found; train and ship it (models/README.md) or set HRC_MOTION_MODEL"
+            f"motion model {chosen} not found; train and ship it (models/README.md) or set HRC_MOTION_MODEL_PATH"
         )
     log.info("loading motion model %s", chosen)
     return LearnedPredictor(load_model(chosen), name=f"dct_former:{chosen.stem}", torchscript=torchscript)

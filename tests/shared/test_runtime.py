@@ -1,6 +1,9 @@
 """Watchdog, liveliness, reachability and config precedence."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -66,6 +69,51 @@ def test_env_then_flags(monkeypatch):
     assert s.rate_hz == 10.0 and s.name == "cli" and z.connect == ["tcp/zenoh:7447"]
     with pytest.raises(ValidationError, match="lease_ms"):
         ZenohConfig(lease_ms=5)
+
+
+def test_unknown_env_vars_refused_with_a_hint(monkeypatch, capsys):
+    """A variable in a service's namespace that names no setting stops the start (pydantic-settings would
+    ignore it, so a misspelt setting would silently run on its default); other namespaces are left alone."""
+    from pydantic_settings import BaseSettings, SettingsConfigDict
+
+    from shared.config import unknown_env_vars
+    from shared.service import parse
+
+    class Demo(BaseSettings):
+        model_config = SettingsConfigDict(env_prefix="HRC_DEMO_")
+        rate_hz: float = 25.0
+        model_path: str = ""
+        mode: str = ""
+
+    for var in [v for v in os.environ if v.upper().startswith(("HRC_DEMO_", "HRC_ZENOH_"))]:
+        monkeypatch.delenv(var)
+    monkeypatch.setenv("hrc_demo_rate_hz", "10")  # known, in any case (as pydantic-settings reads it)
+    monkeypatch.setenv("HRC_OTHER_THING", "1")  # another namespace: not this service's business
+    assert unknown_env_vars(Demo) == []
+    assert parse("demo", Demo, [])[0].rate_hz == 10.0
+    monkeypatch.setenv("HRC_DEMO_RATE", "5")
+    monkeypatch.setenv("HRC_DEMO_MODEL", "m.pt")  # a prefix of a setting: that setting is the hint
+    monkeypatch.setenv("HRC_ZENOH_CONECT", "tcp/zenoh:7447")
+    assert unknown_env_vars(Demo) == ["HRC_DEMO_MODEL (did you mean HRC_DEMO_MODEL_PATH?)",
+                                      "HRC_DEMO_RATE (did you mean HRC_DEMO_RATE_HZ?)"]
+    with pytest.raises(SystemExit) as exit_:
+        parse("demo", Demo, [])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "HRC_DEMO_RATE (did you mean HRC_DEMO_RATE_HZ?)" in err
+    assert "HRC_ZENOH_CONECT (did you mean HRC_ZENOH_CONNECT?)" in err
+    assert "HRC_OTHER_THING" not in err
+
+
+def test_service_process_refuses_a_misspelt_setting():
+    """The real shield process: a misspelt robot base pose variable ends the start with the hint, before
+    any router is needed, instead of a shield that guards a robot at the default pose."""
+    env = {k: v for k, v in os.environ.items() if not k.upper().startswith("HRC_SHIELD_")}
+    env["HRC_SHIELD_ROBOT_BASES"] = "1 0 0 0 0 0"
+    p = subprocess.run([sys.executable, "-m", "services.shield", "--zenoh-connect", "tcp/127.0.0.1:9"],
+                       env=env, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "HRC_SHIELD_ROBOT_BASES (did you mean HRC_SHIELD_ROBOT_BASE?)" in p.stderr
 
 
 def test_liveliness_drop_seen(client_factory):
