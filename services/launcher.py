@@ -97,6 +97,9 @@ def _child_setup(nice: int) -> Callable[[], None]:
     return setup
 
 
+CONFIG_ERROR_RC = 2  # a service's exit code when it refuses its flags, environment or settings (argparse's)
+
+
 @dataclass
 class Child:
     name: str
@@ -106,6 +109,15 @@ class Child:
     died_at: float | None = None
     log_path: Path | None = None
     nice: int = 0  # added to the launcher's niceness (lower priority); only ever raised
+
+    def last_lines(self, n: int = 3) -> list[str]:
+        """The last ``n`` non-empty lines of this child's log (why it exited), [] without a log file."""
+        if self.log_path is None or not self.log_path.is_file():
+            return []
+        with open(self.log_path, "rb") as f:
+            f.seek(max(f.seek(0, os.SEEK_END) - 8192, 0))
+            lines = [ln.strip() for ln in f.read().decode("utf-8", "replace").splitlines() if ln.strip()]
+        return lines[-n:]
 
     def start(self, env: dict[str, str], log_dir: Path | None) -> None:
         out = None
@@ -209,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     session = open_session(ZenohConfig(connect=[ns.endpoint]))
     monitor = Monitor(session)
     next_status = time.monotonic() + ns.status_every_s
+    exit_code = 0
     try:
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
             stop.wait(0.1)
@@ -221,7 +234,13 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 if c.died_at is None:
                     c.died_at = now
-                    log.warning("%s (pid %d) exited with %s", c.name, c.proc.pid, rc)
+                    log.warning("%s (pid %d) exited with %s%s", c.name, c.proc.pid, rc,
+                                "".join(f"\n    | {ln}" for ln in c.last_lines()))
+                if rc == CONFIG_ERROR_RC:  # refused its settings: a restart would refuse them again
+                    log.error("%s refused its configuration (see above); stopping the run", c.name)
+                    exit_code = CONFIG_ERROR_RC
+                    stop.set()
+                    break
                 if not ns.no_restart and now - c.died_at >= ns.restart_delay_s:
                     c.restarts += 1
                     c.start(env, log_dir)
@@ -246,4 +265,4 @@ def main(argv: list[str] | None = None) -> int:
                 c.proc.kill()
                 c.proc.wait()
         log.info("all processes stopped%s", f"; video: {ns.render}" if ns.render else "")
-    return 0
+    return exit_code

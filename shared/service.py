@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
 import zenoh
+from pydantic import ValidationError
 from pydantic_settings import BaseSettings
 
 from shared.config import add_flags, dump, from_args, unknown_env_vars
@@ -67,10 +68,14 @@ def parse(service: str, settings_cls: type[S], argv: Sequence[str] | None) -> tu
     if unknown:  # refused, not ignored: a misspelt setting would otherwise run on its default
         parser.error(f"environment variables that name no {service} or zenoh setting: {', '.join(unknown)} "
                      "(settings and their variables: --help)")
-    # add_flags uses dest=prefix+name with '-' prefix chars; map zenoh ones back.
-    zcfg = ZenohConfig(**{n: getattr(ns, "zenoh-" + n) for n in ZenohConfig.model_fields
-                          if getattr(ns, "zenoh-" + n, None) is not None})
-    return from_args(settings_cls, ns), zcfg, ns
+    try:
+        # add_flags uses dest=prefix+name with '-' prefix chars; map zenoh ones back.
+        zcfg = ZenohConfig(**{n: getattr(ns, "zenoh-" + n) for n in ZenohConfig.model_fields
+                              if getattr(ns, "zenoh-" + n, None) is not None})
+        settings = from_args(settings_cls, ns)
+    except ValidationError as exc:  # exit 2 like any refused flag (a supervisor need not retry it)
+        parser.error(f"invalid settings: {exc}")
+    return settings, zcfg, ns
 
 
 def run_service(service: str, settings_cls: type[S], run: Callable[[ServiceContext[S]], None],

@@ -66,3 +66,23 @@ def test_one_robot_base_for_the_shield_and_the_simulated_cell() -> None:
     assert robot_base_env({"A": "b"}, "") == {"A": "b"}  # no pose given: the services' own defaults
     with pytest.raises(ValueError, match="x y z roll pitch yaw"):
         robot_base_env({}, "1 2 3")
+
+
+def test_a_service_that_refuses_its_configuration_ends_the_run_with_its_reason(tmp_path) -> None:
+    """A refused setting (exit 2) is not restarted forever: the launcher shows the service's own error line
+    and stops everything with exit code 2. Real processes: router, the services, the launcher."""
+    import subprocess
+    import time
+
+    from services.launcher import ROOT
+
+    env = {k: v for k, v in os.environ.items() if not k.upper().startswith("HRC_")}
+    env.update(HRC_MOTION_MODEL="models/motion_deployment_j13.pt", PYTHONPATH=str(ROOT))
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "services", "--duration", "60", "--render", "", "--endpoint",
+                        "tcp/127.0.0.1:7461", "--log-dir", str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=90)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert time.monotonic() - t0 < 45.0  # stopped on the refusal, not at --duration
+    assert "HRC_MOTION_MODEL (did you mean HRC_MOTION_MODEL_PATH?)" in p.stderr
+    assert "motion refused its configuration" in p.stderr and "restarted motion" not in p.stderr

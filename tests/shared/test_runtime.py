@@ -54,8 +54,9 @@ def test_body_part_capsules_contain_segment_balls():
 
 
 def test_env_then_flags(monkeypatch):
-    from shared.service import parse
     from pydantic_settings import BaseSettings, SettingsConfigDict
+
+    from shared.service import parse
 
     class Demo(BaseSettings):
         model_config = SettingsConfigDict(env_prefix="HRC_DEMO_")
@@ -103,6 +104,20 @@ def test_unknown_env_vars_refused_with_a_hint(monkeypatch, capsys):
     assert "HRC_DEMO_RATE (did you mean HRC_DEMO_RATE_HZ?)" in err
     assert "HRC_ZENOH_CONECT (did you mean HRC_ZENOH_CONNECT?)" in err
     assert "HRC_OTHER_THING" not in err
+
+
+def test_invalid_setting_values_exit_like_a_refused_flag(monkeypatch, capsys):
+    """A value a setting refuses ends the start with exit code 2 and the validator's message (a supervisor
+    that restarts crashed services can tell it from a crash)."""
+    from services.shield.config import ShieldSettings
+    from shared.service import parse
+
+    monkeypatch.setenv("HRC_SHIELD_ROBOT_BASE", "1 2")
+    with pytest.raises(SystemExit) as exit_:
+        parse("shield", ShieldSettings, [])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid settings" in err and "has 2 numbers, expected 6" in err
 
 
 def test_service_process_refuses_a_misspelt_setting():
