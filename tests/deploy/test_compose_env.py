@@ -1,6 +1,6 @@
 """The settings compose hands each service are settings that service has and accepts, for the default stack
 and for the real-camera override (deploy/compose.cameras.yaml): a misspelt HRC_* variable would otherwise be
-ignored without a word (the settings ignore unknown variables), and a path the service reads must lie in a
+refused at start (shared.config.unknown_env_vars), and a path the service reads must lie in a
 volume the container mounts or in the image."""
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from services.motion.config import MotionSettings
 from services.pose2d.config import Pose2DSettings
 from services.shield.config import ShieldSettings
 from services.viewer.config import ViewerSettings
+from shared.config import unknown_env_vars
 from shared.zenoh_session import ZenohConfig
 from tests.deploy.compose_config import ROOT, compose_config
 
@@ -27,11 +28,6 @@ def _services(stack: str) -> dict:
     return compose_config(*STACKS[stack], profiles=("viewer",))["services"]
 
 
-def _unknown(env: dict[str, str], prefix: str, settings: type) -> list[str]:
-    fields = {n.upper() for n in settings.model_fields}
-    return [k for k in env if k.startswith(prefix) and k[len(prefix):] not in fields]
-
-
 @pytest.mark.parametrize("stack", STACKS)
 def test_every_hrc_variable_is_a_setting_the_service_accepts(stack: str, monkeypatch: pytest.MonkeyPatch) -> None:
     for name, svc in _services(stack).items():
@@ -39,7 +35,7 @@ def test_every_hrc_variable_is_a_setting_the_service_accepts(stack: str, monkeyp
             continue
         env = {k: str(v) for k, v in (svc.get("environment") or {}).items() if k.startswith("HRC_")}
         prefix = f"HRC_{name.upper()}_"
-        unknown = _unknown(env, prefix, SETTINGS[name]) + _unknown(env, "HRC_ZENOH_", ZenohConfig)
+        unknown = unknown_env_vars(SETTINGS[name], env) + unknown_env_vars(ZenohConfig, env)
         assert not unknown, f"{stack}/{name}: no such setting {unknown}"
         stray = [k for k in env if not k.startswith((prefix, "HRC_ZENOH_")) and k not in SHARED_VARIABLES]
         assert not stray, f"{stack}/{name}: variables of another service {stray}"
@@ -64,3 +60,23 @@ def test_camera_stack_reads_every_site_file_from_a_mount() -> None:
     assert services["pose2d"]["build"]["dockerfile"] == "services/pose2d/Dockerfile.yolo"
     assert services["camera"]["environment"]["HRC_CAMERA_BACKEND"] == "devices"
     assert (ROOT / "deploy/.gitignore").read_text().split().count("site/") == 1  # site files are never committed
+
+
+def test_every_documented_service_variable_is_a_setting() -> None:
+    """Each HRC_<SERVICE>_* / HRC_ZENOH_* name in the docs, Dockerfiles, compose files, Makefile and code
+    outside tests/ names a setting: a service refuses the others at start, so a stale name in the docs
+    would stop whoever follows them. Deliberate misspellings are the ones followed by their hint."""
+    import re
+
+    suffixes = (".md", ".yaml", ".yml", ".py", ".sh", ".txt")
+    files = [p for p in ROOT.rglob("*") if p.is_file() and not any(x.startswith(".") for x in p.relative_to(ROOT).parts)
+             and p.relative_to(ROOT).parts[0] not in ("tests", "out") and
+             (p.suffix in suffixes or p.name.startswith("Dockerfile") or p.name == "Makefile")]
+    seen: dict[str, str] = {}
+    for p in files:
+        for m in re.finditer(r"\bHRC_[A-Z0-9_]*[A-Z0-9]\b(?! \(did you mean)", p.read_text(errors="replace")):
+            seen.setdefault(m.group(0), str(p.relative_to(ROOT)))
+    assert "HRC_SHIELD_ROBOT_BASE" in seen and "HRC_ZENOH_CONNECT" in seen  # the scan reads what it should
+    for cls in (*SETTINGS.values(), ZenohConfig):
+        bad = unknown_env_vars(cls, dict.fromkeys(seen, ""))
+        assert not bad, [(b, seen[b.split()[0]]) for b in bad]
