@@ -109,13 +109,15 @@ class Child:
     died_at: float | None = None
     log_path: Path | None = None
     nice: int = 0  # added to the launcher's niceness (lower priority); only ever raised
+    log_start: int = 0  # size of the log file when this run of the child started
 
     def last_lines(self, n: int = 3) -> list[str]:
-        """The last ``n`` non-empty lines of this child's log (why it exited), [] without a log file."""
+        """The last ``n`` non-empty lines this run of the child wrote to its log (why it exited); [] without
+        a log file. Logs are appended across runs, so nothing from before its start is shown."""
         if self.log_path is None or not self.log_path.is_file():
             return []
         with open(self.log_path, "rb") as f:
-            f.seek(max(f.seek(0, os.SEEK_END) - 8192, 0))
+            f.seek(max(f.seek(0, os.SEEK_END) - 8192, self.log_start))
             lines = [ln.strip() for ln in f.read().decode("utf-8", "replace").splitlines() if ln.strip()]
         return lines[-n:]
 
@@ -124,6 +126,7 @@ class Child:
         if log_dir is not None:
             self.log_path = log_dir / f"{self.name}.log"
             out = open(self.log_path, "ab")
+            self.log_start = out.seek(0, os.SEEK_END)
         self.proc = subprocess.Popen(self.argv, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
                                      preexec_fn=_child_setup(self.nice))
         self.died_at = None

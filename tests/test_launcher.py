@@ -86,3 +86,17 @@ def test_a_service_that_refuses_its_configuration_ends_the_run_with_its_reason(t
     assert time.monotonic() - t0 < 45.0  # stopped on the refusal, not at --duration
     assert "HRC_MOTION_MODEL (did you mean HRC_MOTION_MODEL_PATH?)" in p.stderr
     assert "motion refused its configuration" in p.stderr and "restarted motion" not in p.stderr
+
+
+def test_a_dead_child_shows_only_what_it_wrote_this_run(tmp_path) -> None:
+    """Logs are appended across runs: the lines shown for a child that died are its own, not the last run's."""
+    (tmp_path / "probe.log").write_text("old run: all fine\n")
+    child = Child("probe", [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"])
+    child.start(dict(os.environ), tmp_path)
+    assert child.proc is not None and child.proc.wait(30) == 3
+    assert child.last_lines() == ["boom"]
+    silent = Child("silent", [sys.executable, "-c", "pass"])
+    (tmp_path / "silent.log").write_text("old run: all fine\n")
+    silent.start(dict(os.environ), tmp_path)
+    assert silent.proc is not None and silent.proc.wait(30) == 0
+    assert silent.last_lines() == []
