@@ -47,7 +47,7 @@ class OodThreshold(BaseModel):
 
 def conformal_quantile(scores: np.ndarray, eps: float) -> float:
     """The conformal (1 - eps) quantile of ID scores (+inf when n is too small for eps); the order
-    statistic itself is conformal.py's, shared with the sphere sets."""
+    statistic itself is shared/conformal_quantile.py's, shared with the sphere sets."""
     s = np.asarray(scores, dtype=np.float64).ravel()
     if not np.isfinite(s).all():
         raise ValueError("calibration scores must be finite")

@@ -391,7 +391,8 @@ class SluScorer:
     """Scores inputs against a basis. ``paper`` uses the folded A = S^T U_S (fast, exact)."""
 
     def __init__(self, model: ReducedModel, basis: SluBasis) -> None:
-        p = ParamTable.of(model.params).size
+        table = ParamTable.of(model.params)
+        p = table.size
         if p != basis.p:
             raise ValueError(f"basis has p={basis.p}, model {model.name} has p={p}")
         if basis.hyper.get("out_dim", model.out_dim) != model.out_dim:
@@ -400,7 +401,6 @@ class SluScorer:
         self.basis = basis
         dtype = next(iter(model.params.values())).dtype
         self.a = torch.from_numpy(basis.folded()).to(dtype).contiguous()  # [p, k']
-        table = ParamTable.of(model.params)
         self.table = table
         self._blocks = {n: self.a[o:o + math.prod(sh)].reshape(*sh, -1)
                         for n, sh, o in zip(table.names, table.shapes, table.offsets)}

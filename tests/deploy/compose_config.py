@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import json
 import subprocess
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.conftest import ROOT
+
 COMPOSE_GO = ROOT / ".venv/bin/docker-compose"
 
 

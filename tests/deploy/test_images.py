@@ -21,9 +21,9 @@ from services.motion.config import MotionSettings
 from services.pose2d.config import Pose2DSettings
 from services.shield.config import ShieldSettings
 from services.viewer.config import ViewerSettings
+from tests.conftest import ROOT
 from tests.deploy.compose_config import compose_config
 
-ROOT = Path(__file__).resolve().parents[2]
 REPO_PACKAGES = {"services", "shared", "__future__"}
 # Import names whose distribution is not installed in the test venv (the YOLO extra lives in .venv-yolo).
 DISTRIBUTION_OF = {"ultralytics": "ultralytics", "yaml": "pyyaml", "PIL": "pillow"}
