@@ -6,6 +6,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.pose2d.single_view import GuardZone
 from shared.config import CsvList
 
 EVENT_TYPES = ("sim_occlusion", "missing_person", "lr_swap")
@@ -60,6 +61,12 @@ class Pose2DSettings(BaseSettings):
                                         description="the gate grows by this times the time since last seen (m/s)")
     track_expire_s: float = Field(1.0, gt=0, le=30,
                                   description="a track unseen this long is dropped (its id publishes OOD until then)")
+    single_view_guard: bool = Field(True, description="a person seen in one view only whom no track explains gets "
+                                    "a provisional id publishing OOD 'single_view' (the shield stops) until both "
+                                    "views see them; off: such a person is not published")
+    single_view_zone: str = Field("", description="guard zone 'xmin ymin zmin xmax ymax zmax' (m, world): only a "
+                                  "one-view person whose viewing ray crosses it starts a provisional id; empty: "
+                                  "everywhere")
     track_prefix: str = Field("h", pattern=r"^[A-Za-z0-9_\-.]+$", description="prefix of tracked human ids")
     group_wait_s: float = Field(0.02, ge=0, le=1,
                                 description="sim backend: wait this long for every person's truth of a tick")
@@ -99,6 +106,7 @@ class Pose2DSettings(BaseSettings):
         if self.slu_2d_basis and self.backend != "yolo":
             raise ValueError("slu_2d_basis scores YOLO26-pose detections: it needs backend='yolo' (the simulated "
                              "backend draws its own OOD events)")
+        GuardZone.parse(self.single_view_zone)  # refuse a malformed zone at start
         if self.cams and len(self.cams) != 2:
             raise ValueError(f"cams={self.cams}: stereo triangulation takes exactly two cameras")
         return self

@@ -6,6 +6,9 @@ breaking ghost ambiguities), triangulate each pair (stereo_pose.py), assign the 
 until it expires, so the motion service keeps growing its ISO set from the last valid pose. A person
 seen in one view only is such a missing person (one view cannot give 3D), but its viewing ray keeps the
 nearest track alive for as long as the view sees it (single_view.py), so its occupancy key is not deleted.
+A person seen in one view only whom no track explains gets a provisional track (if its ray crosses the
+guard zone, ``single_view_zone``), published as OOD ``single_view`` until both views see the person, who
+then keeps that id, or until it expires.
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ import logging
 from services.pose2d.association import CrossViewAssociator, mirrored
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import Detection2D, StereoInput
-from services.pose2d.single_view import ViewRay, viewing_ray
+from services.pose2d.single_view import GuardZone, ViewRay, viewing_ray
 from services.pose2d.stereo_pose import StereoPoseEstimator
 from services.pose2d.tracking import Observation, PersonTracker, centroid
 from shared.messages import Calibration, CameraModel, Pose3D
@@ -35,8 +38,9 @@ class MultiPersonEstimator:
         self.cams = self.stereo.cams
         self.associator = CrossViewAssociator(self.stereo.cam1, self.stereo.cam2, gate=settings.assoc_gate,
                                               min_confidence=settings.min_confidence)
+        guard = GuardZone.parse(settings.single_view_zone) if settings.single_view_guard else None
         self.tracker = PersonTracker(settings.track_gate_m, settings.track_gate_speed_mps, settings.track_expire_s,
-                                     prefix=settings.track_prefix)
+                                     prefix=settings.track_prefix, guard=guard)
 
     def estimate(self, tick: StereoInput, dets: dict[str, list[Detection2D]], source: str) -> list[Pose3D]:
         """Poses of every live track at this tick (sorted by id); a track's first pose may be OOD."""
@@ -59,6 +63,14 @@ class MultiPersonEstimator:
         for tid in step.started:
             self.counters.inc("tracking.started")
             self.log.info("track %s started at seq=%d", tid, tick.seq)
+        for tid in step.provisional_started:
+            self.counters.inc("tracking.provisional_started")
+            self.log.info("track %s started at seq=%d as provisional: a person seen in one view only", tid, tick.seq)
+        for tid in step.promoted:
+            self.counters.inc("tracking.promoted")
+            self.log.info("track %s triangulated at seq=%d (was provisional)", tid, tick.seq)
+        if step.outside_zone:
+            self.counters.inc("tracking.single_view_outside_zone", step.outside_zone)
         for tid in step.expired:
             self.counters.inc("tracking.expired")
             self.log.info("track %s expired at seq=%d (unseen for > %.2f s)", tid, tick.seq, self.s.track_expire_s)
@@ -71,6 +83,9 @@ class MultiPersonEstimator:
         for tid in step.missing:
             where = "seen in one view only" if tid in step.single_view else "not seen in both views"
             out.append(self.stereo.ood_pose(tick, tid, source, "missing_person", None, detail=f"track {tid} {where}"))
+        for tid in step.provisional:
+            out.append(self.stereo.ood_pose(tick, tid, source, "single_view", None,
+                                            detail=f"track {tid} seen in one view only, not triangulated yet"))
         return sorted(out, key=lambda p: p.human)
 
     def _rays(self, view: list[Detection2D], unpaired: list[int], cam: CameraModel) -> list[ViewRay]:

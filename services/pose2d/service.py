@@ -156,7 +156,7 @@ class Pose2DNode:
                 poses = self.multi.estimate(tick, dets, self.detector.source)
         except Exception as exc:  # a bug or an input the detector cannot handle: OOD, never a crash
             self._failed(exc, tick.seq)
-            ids = sorted(self.multi.tracker.tracks) if self.multi is not None else [single]
+            ids = self.multi.tracker.live_ids() if self.multi is not None else [single]
             poses = [Pose3D(seq=tick.seq, stamp=tick.stamp, human=h, ood=True, ood_reason="internal_error",
                             source=self.detector.source) for h in ids]
         for pose in poses:

@@ -5,6 +5,11 @@ track id. Without more, the track would expire ``track_expire_s`` after its last
 service would then delete the person's occupancy key, and a shield would decide on the other people alone
 while someone the cameras still see stands in the cell. The ray through the person's keypoints (their
 median, undistorted) lets the tracker keep the track whose last position could lie on it (tracking.py).
+
+A ray that explains no track is a person nobody has triangulated yet (seen first by one camera, or
+occluded in the other since they came in). If it crosses the guarded zone (:class:`GuardZone`), the
+tracker starts a provisional track for it, published as OOD (``single_view``), so the shield stops
+until both views see the person; the triangulated person then inherits the provisional id.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import numpy as np
 
 from services.pose2d.detector import Detection2D
 from services.pose2d.triangulation import undistort
+from shared.config import parse_floats
 from shared.messages import CameraModel
 
 MIN_RAY_JOINTS = 4  # confident keypoints needed to place a ray (as association needs to score a pair)
@@ -32,6 +38,46 @@ class ViewRay:
         v = np.asarray(point, float) - self.origin
         along = max(float(v @ self.direction), 0.0)
         return float(np.linalg.norm(v - along * self.direction))
+
+    def angle_to(self, other: ViewRay) -> float:
+        """Angle (rad) between the two directions."""
+        return float(np.arccos(np.clip(self.direction @ other.direction, -1.0, 1.0)))
+
+
+@dataclass(frozen=True)
+class GuardZone:
+    """Axis-aligned box (m, world) in which a person seen in one view only stops the robot; ``None``
+    bounds (the default zone): everywhere. Sized by the integrator: the robot's reach plus the separation
+    distance plus a person's reach round the ray's point (the median keypoint, near the hips)."""
+
+    lo: np.ndarray | None = None  # [3] xmin, ymin, zmin
+    hi: np.ndarray | None = None  # [3] xmax, ymax, zmax
+
+    @classmethod
+    def parse(cls, spec: str) -> GuardZone:
+        """``'xmin ymin zmin xmax ymax zmax'`` (spaces or commas), or '' for everywhere."""
+        if not spec.strip():
+            return cls()
+        v = np.array(parse_floats(spec, 6, "guard zone", "(xmin ymin zmin xmax ymax zmax, m)"))
+        if not (v[:3] < v[3:]).all():
+            raise ValueError(f"guard zone {spec!r}: each min must be below its max")
+        return cls(v[:3], v[3:])
+
+    def crossed_by(self, ray: ViewRay) -> bool:
+        """Whether the half-line meets the box (slab test); always True for the unbounded zone."""
+        if self.lo is None or self.hi is None:
+            return True
+        t0, t1 = 0.0, np.inf
+        for o, d, lo, hi in zip(ray.origin, ray.direction, self.lo, self.hi):
+            if abs(d) < 1e-12:
+                if not lo <= o <= hi:
+                    return False
+                continue
+            a, b = sorted(((lo - o) / d, (hi - o) / d))
+            t0, t1 = max(t0, a), min(t1, b)
+            if t0 > t1:
+                return False
+        return True
 
 
 def viewing_ray(cam: CameraModel, det: Detection2D, min_confidence: float) -> ViewRay | None:

@@ -14,6 +14,14 @@ views is there even when its pose is OOD (low confidence, a suspected left/right
 then publishes that OOD pose, so the motion service's sets for it are invalid and a shield stops for it
 instead of never hearing of it. A triangulation that failed its checks has no joints, so no centroid,
 and spawns nothing.
+
+A ray that neither sights an unmatched track nor passes within the gate of a track matched this tick is a
+person nobody has triangulated. With a guard zone (single_view.GuardZone) such a ray, if it crosses the zone,
+starts a provisional track: no position, only its last ray, published as OOD ``single_view`` so the shield
+stops. Later rays of the same camera within the angle one step can move a person's ray (at
+:data:`NEAREST_DEPTH_M` from the camera) keep it, and it expires like any track. The first 3D observation
+no track takes that lies within the gate of its ray inherits its id, so the person's occupancy key goes on
+without the motion service seeing an id vanish (which it would answer with ``input_missing`` sets).
 """
 from __future__ import annotations
 
@@ -23,10 +31,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from services.pose2d.single_view import ViewRay
+from services.pose2d.single_view import GuardZone, ViewRay
 
 INFEASIBLE = 1e6
 VELOCITY_SMOOTHING = 0.3  # weight of the newest finite-difference velocity (exponential smoothing)
+NEAREST_DEPTH_M = 0.5  # nearest a person is taken to stand to a camera: bounds how far one step turns its ray
 
 
 @dataclass
@@ -45,6 +54,16 @@ class PersonTrack:
         return self.centroid + self.velocity * max(stamp - self.last_seen, 0.0)
 
 
+@dataclass
+class ProvisionalTrack:
+    """A person one view sees and nobody has triangulated: no position, the last viewing ray only."""
+
+    id: str
+    ray: ViewRay
+    created: float
+    last_sighted: float
+
+
 @dataclass(frozen=True)
 class Observation:
     """A person triangulated this tick: its centroid (None: no usable 3D, so no track either)."""
@@ -56,13 +75,19 @@ class Observation:
 class TrackStep:
     """Result of one tick: track id per observation (None: unassigned, dropped), the ids alive but
     unseen in 3D this tick (``single_view``: those of them a single-view ray sighted), the ids that just
-    expired, and the ids started this tick."""
+    expired, and the ids started this tick; the live provisional ids (``provisional``, of which
+    ``provisional_started`` are new), the provisional ids a 3D observation took over (``promoted``), and
+    the unexplained rays that started nothing because they miss the guard zone (``outside_zone``)."""
 
     ids: list[str | None]
     missing: list[str] = field(default_factory=list)
     single_view: list[str] = field(default_factory=list)
     expired: list[str] = field(default_factory=list)
     started: list[str] = field(default_factory=list)
+    provisional: list[str] = field(default_factory=list)
+    provisional_started: list[str] = field(default_factory=list)
+    promoted: list[str] = field(default_factory=list)
+    outside_zone: int = 0
 
 
 def centroid(joints: np.ndarray) -> np.ndarray | None:
@@ -72,17 +97,24 @@ def centroid(joints: np.ndarray) -> np.ndarray | None:
 
 
 class PersonTracker:
-    """Assigns observations to tracks (see module docstring); ids are ``prefix`` + a counter."""
+    """Assigns observations to tracks (see module docstring); ids are ``prefix`` + a counter. ``guard``
+    None: unexplained rays start nothing (no provisional tracks)."""
 
     def __init__(self, gate_m: float = 0.5, gate_speed_mps: float = 2.5, expire_s: float = 1.0,
-                 max_speed_mps: float = 3.0, prefix: str = "h") -> None:
+                 max_speed_mps: float = 3.0, prefix: str = "h", guard: GuardZone | None = None) -> None:
         self.gate_m = gate_m
         self.gate_speed_mps = gate_speed_mps
         self.expire_s = expire_s
         self.max_speed_mps = max_speed_mps
         self.prefix = prefix
+        self.guard = guard
         self.tracks: dict[str, PersonTrack] = {}
+        self.provisional: dict[str, ProvisionalTrack] = {}
         self._next = 0
+
+    def live_ids(self) -> list[str]:
+        """Every id that publishes this tick: tracks and provisional tracks, sorted."""
+        return sorted([*self.tracks, *self.provisional])
 
     def predicted(self, stamp: float) -> np.ndarray:
         """Predicted centroids [T, 3] of the live tracks (order of :attr:`tracks`)."""
@@ -95,6 +127,9 @@ class PersonTracker:
 
     def _gate(self, t: PersonTrack, stamp: float) -> float:
         return self.gate_m + self.gate_speed_mps * max(stamp - t.last_seen, 0.0)
+
+    def _ray_gate(self, p: ProvisionalTrack, stamp: float) -> float:
+        return self.gate_m + self.gate_speed_mps * max(stamp - p.last_sighted, 0.0)
 
     def step(self, stamp: float, obs: list[Observation], rays: Sequence[ViewRay] = ()) -> TrackStep:
         tracks = list(self.tracks.values())
@@ -115,8 +150,10 @@ class PersonTracker:
                     ids[i] = tracks[k].id
                     seen.add(tracks[k].id)
         out = TrackStep(ids)
+        self._promote(stamp, obs, out, seen)
         unmatched = [t for t in tracks if t.id not in seen]
-        sighted = self._sight(unmatched, rays, stamp)
+        matched = [t for t in self.tracks.values() if t.id in seen]
+        sighted, unexplained = self._sight(unmatched, matched, rays, stamp)
         for t in unmatched:
             if stamp - max(t.last_seen, t.last_sighted) > self.expire_s:
                 del self.tracks[t.id]
@@ -125,6 +162,7 @@ class PersonTracker:
                 out.missing.append(t.id)
                 if t.id in sighted:
                     out.single_view.append(t.id)
+        self._provisional_step(stamp, unexplained, out)
         for i, o in enumerate(obs):
             if ids[i] is None and o.centroid is not None:
                 tid = self._new_id()
@@ -133,11 +171,64 @@ class PersonTracker:
                 out.started.append(tid)
         return out
 
-    def _sight(self, unmatched: list[PersonTrack], rays: Sequence[ViewRay], stamp: float) -> set[str]:
+    def _promote(self, stamp: float, obs: list[Observation], out: TrackStep, seen: set[str]) -> None:
+        """3D observations no track took, within the gate of a provisional track's last ray, take its id
+        (Hungarian on the ray distance): the person the one view saw is now triangulated."""
+        free = [i for i, o in enumerate(obs) if out.ids[i] is None and o.centroid is not None]
+        prov = list(self.provisional.values())
+        if not free or not prov:
+            return
+        cost = np.full((len(free), len(prov)), INFEASIBLE)
+        for a, i in enumerate(free):
+            for b, p in enumerate(prov):
+                d = p.ray.distance(obs[i].centroid)  # type: ignore[arg-type]
+                if d <= self._ray_gate(p, stamp):
+                    cost[a, b] = d
+        for a, b in zip(*linear_sum_assignment(cost)):
+            if cost[a, b] < INFEASIBLE:
+                i, p = free[a], prov[b]
+                del self.provisional[p.id]
+                self.tracks[p.id] = PersonTrack(p.id, np.asarray(obs[i].centroid, float), np.zeros(3), stamp, p.created)
+                out.ids[i] = p.id
+                out.promoted.append(p.id)
+                seen.add(p.id)
+
+    def _provisional_step(self, stamp: float, rays: list[ViewRay], out: TrackStep) -> None:
+        """Unexplained rays keep the nearest provisional track of their camera (within the angle one step
+        can turn a ray) or, crossing the guard zone, start one; provisional tracks unsighted for
+        ``expire_s`` expire."""
+        for ray in rays:
+            best = None
+            for p in self.provisional.values():
+                if p.ray.cam != ray.cam:
+                    continue
+                ang = ray.angle_to(p.ray)
+                if ang <= np.arctan2(self._ray_gate(p, stamp), NEAREST_DEPTH_M) and (best is None or ang < best[0]):
+                    best = (ang, p)
+            if best is not None:
+                best[1].ray, best[1].last_sighted = ray, stamp
+            elif self.guard is not None and self.guard.crossed_by(ray):
+                tid = self._new_id()
+                self.provisional[tid] = ProvisionalTrack(tid, ray, stamp, stamp)
+                out.provisional_started.append(tid)
+            else:
+                out.outside_zone += 1
+        for p in list(self.provisional.values()):
+            if stamp - p.last_sighted > self.expire_s:
+                del self.provisional[p.id]
+                out.expired.append(p.id)
+            else:
+                out.provisional.append(p.id)
+
+    def _sight(self, unmatched: list[PersonTrack], matched: list[PersonTrack], rays: Sequence[ViewRay],
+               stamp: float) -> tuple[set[str], list[ViewRay]]:
         """Ids of the unmatched tracks a ray passes within the gate of (the nearest one per ray); their
         ``last_sighted`` becomes ``stamp``. The last centroid, not the extrapolation: a person occluded in
-        one view has often stopped, and the gate grows with the time since the last 3D match anyway."""
+        one view has often stopped, and the gate grows with the time since the last 3D match anyway.
+        Also the rays that explain nobody: they sight no unmatched track and pass within the gate of no
+        track matched this tick (a second detection of a triangulated person is not a new person)."""
         sighted: set[str] = set()
+        unexplained: list[ViewRay] = []
         for ray in rays:
             best = None
             for t in unmatched:
@@ -147,7 +238,9 @@ class PersonTracker:
             if best is not None:
                 best[1].last_sighted = stamp
                 sighted.add(best[1].id)
-        return sighted
+            elif not any(ray.distance(t.centroid) <= self._gate(t, stamp) for t in matched):
+                unexplained.append(ray)
+        return sighted, unexplained
 
     def _update(self, t: PersonTrack, c: np.ndarray, stamp: float) -> None:
         dt = stamp - t.last_seen

@@ -10,7 +10,7 @@ from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import Detection2D, StereoInput
 from services.pose2d.multi_person import MultiPersonEstimator
 from services.pose2d.simulated_detector import SimulatedDetector
-from services.pose2d.single_view import ViewRay, viewing_ray
+from services.pose2d.single_view import GuardZone, ViewRay, viewing_ray
 from services.pose2d.tracking import Observation, PersonTracker
 from shared.metrics import Counters
 from tests.pose2d.rig import STANDING, project, rig, sim_truth
@@ -86,3 +86,103 @@ def test_person_in_one_view_keeps_its_id_then_expires_when_gone_from_both():
     missing = [k for k in gone if idb in poses[k]]
     assert 23 <= len(missing) <= 26 and missing == list(range(105, 105 + len(missing)))  # expires ~1.0 s later
     assert est.counters.get("tracking.expired") == 1
+
+
+# ---- a person seen in one view only whom no track explains: provisional track (guard zone)
+
+def test_guard_zone_parse_and_ray_test():
+    assert GuardZone.parse("").crossed_by(ray_through([50.0, 0.0, 1.0]))  # unbounded: every ray
+    z = GuardZone.parse("-1, -1, 0, 1, 1, 2")
+    assert z.crossed_by(ray_through([0.0, 0.0, 1.0]))
+    assert z.crossed_by(ray_through([0.9, 0.5, 1.9]))
+    assert not z.crossed_by(ray_through([3.0, 0.0, 1.0]))  # passes 2 m beside the box
+    assert not z.crossed_by(ViewRay("cam", np.array([0.0, -4.0, 1.0]), np.array([0.0, -1.0, 0.0])))  # box behind
+    assert z.crossed_by(ViewRay("cam", np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])))  # starts inside
+    assert not z.crossed_by(ViewRay("cam", np.array([0.0, -4.0, 3.0]), np.array([0.0, 1.0, 0.0])))  # parallel, above
+    for bad in ("1 2 3", "0 0 0 1 1 nan", "0 0 0 -1 1 1", "a b c d e f"):
+        with pytest.raises(ValueError):
+            GuardZone.parse(bad)
+    with pytest.raises(ValueError, match="guard zone"):
+        Pose2DSettings(single_view_zone="0 0 0 1 1")
+
+
+def test_unexplained_ray_starts_a_provisional_track_that_expires():
+    tr = PersonTracker(gate_m=0.5, gate_speed_mps=2.5, expire_s=1.0, guard=GuardZone())
+    p = np.array([0.5, 0.0, 1.0])
+    step = tr.step(0.0, [], [ray_through(p)])
+    (pid,) = step.provisional_started
+    assert step.provisional == [pid] and step.ids == [] and not tr.tracks
+    for t in np.arange(0.04, 2.0, 0.04):  # the same person walking slowly sideways, one view only
+        step = tr.step(float(t), [], [ray_through(p + [0.5 * t, 0.0, 0.0])])
+        assert step.provisional == [pid] and not step.provisional_started
+    assert tr.live_ids() == [pid]
+    assert tr.step(2.0 + 0.9, []).provisional == [pid]  # unseen, not yet expired: still published
+    step = tr.step(2.0 + 1.1, [])
+    assert step.expired == [pid] and not step.provisional and tr.live_ids() == []
+
+
+def test_provisional_id_passes_to_the_triangulated_person():
+    tr = PersonTracker(gate_m=0.5, gate_speed_mps=2.5, expire_s=1.0, guard=GuardZone())
+    p = np.array([0.5, 1.0, 1.0])
+    (pid,) = tr.step(0.0, [], [ray_through(p)]).provisional_started
+    tr.step(0.04, [], [ray_through(p)])
+    far = np.array([-2.0, 1.0, 1.0])  # someone else, 2.5 m off the ray: a new id
+    step = tr.step(0.08, [Observation(far), Observation(p + [0.05, 0.3, 0.0])])  # 0.3 m further along the ray
+    assert step.ids[1] == pid and step.promoted == [pid] and step.ids[0] not in (pid, None)
+    assert step.started == [step.ids[0]] and not step.provisional and not tr.provisional
+    assert tr.tracks[pid].created == 0.0
+    assert tr.step(0.12, [Observation(p)]).ids == [pid]  # an ordinary track from now on
+
+
+def test_rays_that_explain_a_track_or_miss_the_zone_start_nothing():
+    z = GuardZone(np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 2.0]))
+    tr = PersonTracker(gate_m=0.5, gate_speed_mps=2.5, expire_s=1.0, guard=z)
+    a = np.array([0.0, 0.0, 1.0])
+    (ida,) = tr.step(0.0, [Observation(a)]).ids
+    step = tr.step(0.04, [Observation(a)], [ray_through(a + [0.1, 0.0, 0.0])])  # a 2nd detection of A
+    assert step.ids == [ida] and not step.provisional_started and step.outside_zone == 0
+    step = tr.step(0.08, [Observation(a)], [ray_through([4.0, 0.0, 1.0])])  # someone far outside the zone
+    assert not step.provisional_started and step.outside_zone == 1 and not tr.provisional
+    off = PersonTracker(gate_m=0.5, gate_speed_mps=2.5, expire_s=1.0)  # no guard: the old behaviour
+    step = off.step(0.0, [], [ray_through(a)])
+    assert not step.provisional_started and off.live_ids() == []
+
+
+def test_person_first_seen_in_one_view_publishes_ood_then_keeps_the_id():
+    calib = rig(distance=4.0, baseline=2.0)
+    s = Pose2DSettings(ood_rate=0.0, track_expire_s=1.0)
+    est = MultiPersonEstimator(calib, s, Counters())
+    det = SimulatedDetector(s, calib)
+    one_view = range(0, 40)  # 1.6 s in the left view only, from the first frame
+    t0 = time.time() - 100
+    poses = []
+    for k in range(80):
+        stamp = t0 + k * DT
+        b = sim_truth(calib, STANDING + np.array([0.9 - 0.01 * k, 0.3, 0.0]), k, stamp, human="pb")
+        if k in one_view:
+            b = b.model_copy(update={"in_view": np.stack([b.in_view[0], np.zeros_like(b.in_view[1])])})
+        tick = StereoInput(stamp, k, est.cams, truths=(b,))
+        poses.append({p.human: p for p in est.estimate(tick, det.detect(tick), "simulated")})
+    (pid,) = set(poses[0])
+    assert all(set(pk) == {pid} for pk in poses)  # one id from the first frame on, never a second
+    assert all(poses[k][pid].ood and poses[k][pid].ood_reason == "single_view" and poses[k][pid].joints is None
+               for k in one_view)
+    assert all(not poses[k][pid].ood for k in range(42, 80))  # triangulated: valid under the same id
+    c = est.counters
+    assert c.get("tracking.provisional_started") == 1 and c.get("tracking.promoted") == 1
+    assert c.get("tracking.started") == 0 and c.get("ood.single_view") == len(one_view)
+
+
+def test_guard_off_or_zone_elsewhere_publishes_nobody_for_a_one_view_person():
+    calib = rig(distance=4.0, baseline=2.0)
+    for s in (Pose2DSettings(ood_rate=0.0, single_view_guard=False),
+              Pose2DSettings(ood_rate=0.0, single_view_zone="5 5 0 6 6 2")):
+        est = MultiPersonEstimator(calib, s, Counters())
+        det = SimulatedDetector(s, calib)
+        for k in range(10):
+            b = sim_truth(calib, STANDING + np.array([0.9, 0.3, 0.0]), k, time.time() - 10 + k * DT, human="pb")
+            b = b.model_copy(update={"in_view": np.stack([b.in_view[0], np.zeros_like(b.in_view[1])])})
+            tick = StereoInput(b.stamp, k, est.cams, truths=(b,))
+            assert est.estimate(tick, det.detect(tick), "simulated") == []
+        if s.single_view_guard:
+            assert est.counters.get("tracking.single_view_outside_zone") == 10
