@@ -13,6 +13,11 @@ def _chunk(name: str, what: str) -> str:
     return name
 
 
+def is_id(name: str) -> bool:
+    """Whether ``name`` can be an id chunk of a key (camera, human, robot, service)."""
+    return bool(_CHUNK.match(name))
+
+
 def camera_frame(cam: str) -> str:
     return f"{ROOT}/camera/{_chunk(cam, 'camera id')}/frame"
 
@@ -48,6 +53,10 @@ def shield_status(robot: str) -> str:
 def alive(service: str, instance: str) -> str:
     return f"{ROOT}/alive/{_chunk(service, 'service')}/{_chunk(instance, 'instance')}"
 
+
+# Who is in the cell at a capture stamp (Roster): pose2d's, and motion's relay of it for the shield.
+POSE_ROSTER = f"{ROOT}/roster/pose3d"
+OCCUPANCY_ROSTER = f"{ROOT}/roster/occupancy"
 
 ALL_FRAMES = f"{ROOT}/camera/*/frame"
 ALL_SIM_TRUTH = f"{ROOT}/sim/*/truth"

@@ -15,6 +15,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_valida
 
 from shared.errors import WireError
 from shared.joints import NUM_JOINTS
+from shared.keys import is_id
 
 WIRE_VERSION = 1
 # A capture stamp before 2000-01-01 or more than this far in the future is not sane.
@@ -232,6 +233,30 @@ class Pose3D(Stamped):
         return self
 
 
+class Roster(Stamped):
+    """Everyone the cameras account for at capture ``stamp``: the ids published for that capture.
+
+    Why: without it an empty cell and a silent pipeline look the same (no occupancy at all), so a shield
+    could only stop. pose2d sends one per processed stereo tick (``hrc/roster/pose3d``); motion relays it
+    with the ids it still holds sets for (``hrc/roster/occupancy``). ``unaccounted`` counts detections of
+    that capture that reached no published id (a failed triangulation, a detection too weak to place): a
+    cell is known to be clear only when ``humans`` is empty and ``unaccounted`` is 0."""
+
+    humans: list[str]
+    unaccounted: int = Field(ge=0)
+    source: str  # 'simulated' | 'yolo' | ...
+
+    @field_validator("humans")
+    @classmethod
+    def _ids(cls, v: list[str]) -> list[str]:
+        bad = [h for h in v if not is_id(h)]
+        if bad:
+            raise WireError("schema", f"roster ids {bad} are not valid human ids")
+        if len(set(v)) != len(v):
+            raise WireError("schema", "roster ids repeat")
+        return v
+
+
 # ---------------------------------------------------------------- motion
 
 
@@ -373,5 +398,5 @@ class ShieldStatus(Stamped):
 
 MESSAGE_TYPES: dict[str, type[WireModel]] = {
     m.__name__: m
-    for m in (Calibration, Frame, SimTruth, Pose3D, MotionPrediction, Occupancy, ShieldCommand, ShieldStatus)
+    for m in (Calibration, Frame, SimTruth, Pose3D, Roster, MotionPrediction, Occupancy, ShieldCommand, ShieldStatus)
 }

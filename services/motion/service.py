@@ -7,6 +7,8 @@ Rejected input (malformed, wrong shape, NaN, stale, out of order) is counted by 
 simply missing here. Tick stamps: the capture stamp of the pose; a watchdog tick takes the nominal
 capture time last + 1/rate; a pose that arrives after the watchdog already used its slot does not
 step Algorithm 1 again (M would shift twice in one period), it only refreshes the ISO anchor.
+pose2d's roster of each tick (``hrc/roster/pose3d``) is relayed on ``hrc/roster/occupancy`` with the ids
+this service still holds sets for, so a shield can tell an empty cell from a silent pipeline.
 """
 from __future__ import annotations
 
@@ -32,11 +34,12 @@ from shared import keys
 from shared.codec import encode
 from shared.inbox import Inbox, Received
 from shared.joints import NUM_JOINTS
-from shared.messages import MotionPrediction, Pose3D
+from shared.messages import MotionPrediction, Pose3D, Roster
 from shared.service import ServiceContext
 from shared.zenoh_session import safety_publisher
 
 WILDCARD = "*"
+ROSTER_POLL_S = 0.01  # longest idle wait: a roster is relayed within this (no pose wakes the loop in an empty cell)
 MAX_CATCH_UP_TICKS = 50  # watchdog ticks run back-to-back at most (a stalled process skips the rest)
 
 
@@ -162,6 +165,10 @@ class MotionService:
         self.inbox: Inbox[Pose3D] = Inbox(ctx.session, keys.ALL_POSE3D, Pose3D, ctx.counters,
                                           max_age_s=s.max_pose_age_s, queue=s.queue, name="pose3d",
                                           logger=ctx.log)
+        self.rosters: Inbox[Roster] = Inbox(ctx.session, keys.POSE_ROSTER, Roster, ctx.counters,
+                                            max_age_s=s.max_pose_age_s, queue=s.queue, name="roster", logger=ctx.log)
+        self.pub_roster = safety_publisher(ctx.session, keys.OCCUPANCY_ROSTER)
+        self.roster_seq = 0
         now = time.monotonic()
         for h in s.humans:
             if h != WILDCARD:
@@ -188,18 +195,33 @@ class MotionService:
         try:
             while not self.ctx.stop.is_set():
                 now = time.monotonic()
-                wake = min([t.deadline for t in self.tracks.values()] + [now + 0.05, next_stats])
+                wake = min([t.deadline for t in self.tracks.values()] + [now + ROSTER_POLL_S, next_stats])
                 rec = self.inbox.get(max(wake - now, 0.0))
                 while rec is not None:  # drain first: a queued pose must not lose its slot to the watchdog
                     self.on_pose(rec)
                     rec = self.inbox.get(0.0)
                 self.watchdog(time.monotonic())
+                roster = self.rosters.get(0.0)
+                while roster is not None:  # after the poses of its tick, so their tracks exist
+                    self.relay_roster(roster.msg)
+                    roster = self.rosters.get(0.0)
                 if time.monotonic() >= next_stats:
                     self.log_stats()
                     next_stats += self.s.stats_every_s
         finally:
             self.log_stats()
             self.inbox.undeclare()
+            self.rosters.undeclare()
+            self.pub_roster.undeclare()
+
+    def relay_roster(self, msg: Roster) -> None:
+        """pose2d's roster for the shield: its ids plus every person this service still holds sets for
+        (an expiring track keeps its key until the DELETE), so an empty roster here means no key is left."""
+        humans = sorted(set(msg.humans) | set(self.tracks))
+        self.pub_roster.put(encode(Roster(seq=self.roster_seq, stamp=msg.stamp, humans=humans,
+                                          unaccounted=msg.unaccounted, source=msg.source)))
+        self.roster_seq += 1
+        self.counters.inc("published.roster")
 
     def on_pose(self, rec: Received[Pose3D]) -> None:
         msg = rec.msg

@@ -39,6 +39,7 @@ class MultiPersonEstimator:
         self.associator = CrossViewAssociator(self.stereo.cam1, self.stereo.cam2, gate=settings.assoc_gate,
                                               min_confidence=settings.min_confidence)
         guard = GuardZone.parse(settings.single_view_zone) if settings.single_view_guard else None
+        self.unaccounted = 0  # detections of the last tick that reached no published id (Roster.unaccounted)
         self.tracker = PersonTracker(settings.track_gate_m, settings.track_gate_speed_mps, settings.track_expire_s,
                                      prefix=settings.track_prefix, guard=guard)
 
@@ -58,6 +59,7 @@ class MultiPersonEstimator:
             obs.append(Observation(centroid(pose.joints) if pose.joints is not None else None))
         rays = self._rays(v1, un1, self.stereo.cam1) + self._rays(v2, un2, self.stereo.cam2)
         step = self.tracker.step(tick.stamp, obs, rays)
+        self.unaccounted = (len(un1) + len(un2) - len(rays)) + step.unguarded  # too weak to place; no guard
         if step.single_view:
             self.counters.inc("tracking.single_view", len(step.single_view))
         for tid in step.started:
@@ -78,6 +80,7 @@ class MultiPersonEstimator:
         for pose, tid in zip(poses, step.ids):
             if tid is None:  # no 3D at all (failed triangulation) and no track explains it: nothing to place
                 self.counters.inc("tracking.dropped")
+                self.unaccounted += 1
                 continue
             out.append(pose.model_copy(update={"human": tid}))
         for tid in step.missing:

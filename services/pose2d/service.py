@@ -26,7 +26,7 @@ from shared import keys
 from shared.codec import decode, encode
 from shared.errors import WireError
 from shared.inbox import Inbox
-from shared.messages import Calibration, Pose3D, SimTruth
+from shared.messages import Calibration, Pose3D, Roster, SimTruth
 from shared.metrics import Counters
 from shared.service import ServiceContext
 from shared.zenoh_session import safety_publisher
@@ -122,6 +122,8 @@ class Pose2DNode:
         self.estimator = self.multi.stereo if self.multi else StereoPoseEstimator(calib, settings, counters, log)
         self.estimator.model = initial_uncertainty(settings, self.detector.source, log)
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._pub_roster = safety_publisher(session, keys.POSE_ROSTER) if self.multi else None
+        self._roster_seq = 0
         self._last_error_log = -1e9
         log.info("triangulating from cameras %s", list(self.estimator.cams))
 
@@ -145,15 +147,18 @@ class Pose2DNode:
             self.counters.inc("published.pose3d_ood")
 
     def on_tick(self, tick: StereoInput) -> list[Pose3D]:
-        """Several people: detect, associate, triangulate, track; publish one pose per live track. A
-        failing tick publishes OOD for every live track (they must not go silent-valid)."""
+        """Several people: detect, associate, triangulate, track; publish one pose per live track, then
+        the tick's Roster. A failing tick publishes OOD for every live track (they must not go
+        silent-valid) and no roster (it saw nothing, so it cannot say who is there)."""
         single = f"{self.s.track_prefix}0"  # multi_person off: one person, one id
+        ok = False
         try:
             dets = self.detector.detect(tick)
             if self.multi is None:
                 poses = [self.estimator.estimate(tick, dets, single, self.detector.source)]
             else:
                 poses = self.multi.estimate(tick, dets, self.detector.source)
+            ok = True
         except Exception as exc:  # a bug or an input the detector cannot handle: OOD, never a crash
             self._failed(exc, tick.seq)
             ids = self.multi.tracker.live_ids() if self.multi is not None else [single]
@@ -161,6 +166,12 @@ class Pose2DNode:
                             source=self.detector.source) for h in ids]
         for pose in poses:
             self._publish(pose)
+        if ok and self.multi is not None and self._pub_roster is not None:  # after the poses: a consumer has them first
+            self._pub_roster.put(encode(Roster(seq=self._roster_seq, stamp=tick.stamp,
+                                               humans=sorted(p.human for p in poses),
+                                               unaccounted=self.multi.unaccounted, source=self.detector.source)))
+            self._roster_seq += 1
+            self.counters.inc("published.roster")
         return poses
 
     def on_truths(self, truths: list[SimTruth]) -> list[Pose3D]:
@@ -185,6 +196,8 @@ class Pose2DNode:
     def close(self) -> None:
         for pub in self._pubs.values():
             pub.undeclare()
+        if self._pub_roster is not None:
+            self._pub_roster.undeclare()
 
 
 def run(ctx: ServiceContext[Pose2DSettings]) -> None:

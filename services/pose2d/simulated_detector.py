@@ -188,8 +188,8 @@ class SimulatedDetector:
         affected = event is not None and cam in event.cams
         score_ab = SCORE_OOD if affected else SCORE_IN
         ood_score = float(rng.beta(*score_ab))
-        if affected and event.kind == "missing_person":
-            return []
+        if (affected and event.kind == "missing_person") or not in_view.any():
+            return []  # (no joint in the image: a real detector sees nothing of the person either)
         box = person_box(uv_true, in_view, s.box_margin)
         size = float(np.sqrt(max((box[2] - box[0]) * (box[3] - box[1]), 1.0)))
         sigma = KAPPA * size * s.alpha * frame_factor  # [J] px, true std per axis

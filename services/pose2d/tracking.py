@@ -77,7 +77,8 @@ class TrackStep:
     unseen in 3D this tick (``single_view``: those of them a single-view ray sighted), the ids that just
     expired, and the ids started this tick; the live provisional ids (``provisional``, of which
     ``provisional_started`` are new), the provisional ids a 3D observation took over (``promoted``), and
-    the unexplained rays that started nothing because they miss the guard zone (``outside_zone``)."""
+    the unexplained rays that started nothing because they miss the guard zone (``outside_zone``) or
+    because there is no guard (``unguarded``)."""
 
     ids: list[str | None]
     missing: list[str] = field(default_factory=list)
@@ -88,6 +89,7 @@ class TrackStep:
     provisional_started: list[str] = field(default_factory=list)
     promoted: list[str] = field(default_factory=list)
     outside_zone: int = 0
+    unguarded: int = 0
 
 
 def centroid(joints: np.ndarray) -> np.ndarray | None:
@@ -207,7 +209,9 @@ class PersonTracker:
                     best = (ang, p)
             if best is not None:
                 best[1].ray, best[1].last_sighted = ray, stamp
-            elif self.guard is not None and self.guard.crossed_by(ray):
+            elif self.guard is None:
+                out.unguarded += 1
+            elif self.guard.crossed_by(ray):
                 tid = self._new_id()
                 self.provisional[tid] = ProvisionalTrack(tid, ray, stamp, stamp)
                 out.provisional_started.append(tid)

@@ -7,7 +7,8 @@ moved there from the world, ``robot_base``) is computed over the window
 rest T_r + T_s later, so the person's reachable set over that whole window must miss the robot.
 clearance <= stop_distance -> STOP, <= slow_distance -> SLOW, else CONTINUE. OOD / fallback sets are
 sound (ISO 13855 growth from the last valid pose) and are used, but never give CONTINUE. The cell's
-state is the worst over persons; no data at all, or a lost producer, is STOP."""
+state is the worst over persons; no data at all, or a lost producer, is STOP, unless the producer's
+fresh roster says the cameras saw nobody (:func:`cell_empty`): then the robot may run at full speed."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,7 +17,7 @@ from typing import Any
 from services.shield.braking import PathState
 from services.shield.config import ShieldSettings
 from services.shield.failsafe import CycleResult, Failsafe, TrackedHuman
-from services.shield.inputs import StreamState
+from services.shield.inputs import RosterState, StreamState
 from services.shield.separation import HumanSet, min_separation
 from services.shield.workspace import RobotCapsules
 from shared.keys import INPUT_MISSING
@@ -87,6 +88,27 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
     return Trusted(s.human, h, max(age, 0.0), max(cfg.v_human, h.v_max), cap, occ.stamp, occ.mode)
 
 
+def cell_empty(roster: RosterState | None, now: float, now_mono: float, cfg: ShieldSettings) -> bool:
+    """Whether the newest roster says the cameras saw nobody: it names no one and no unaccounted
+    detection, passed the same trust checks as an occupancy (newest not rejected, not ahead of the clock,
+    arrived within ``watchdog_s``, capture at most ``max_data_age_s`` old). An empty cell is a claim the
+    perception makes at every capture; the lack of any occupancy alone is not (it is also what a silent
+    pipeline looks like)."""
+    if roster is None or roster.rec is None:
+        return False
+    rec, msg = roster.rec, roster.rec.msg
+    if roster.last_reject_mono is not None and roster.last_reject_mono >= rec.t_rx_mono:
+        return False
+    age = now - msg.stamp
+    return (not msg.humans and msg.unaccounted == 0 and -cfg.max_future_s <= age <= cfg.max_data_age_s
+            and now_mono - rec.t_rx_mono <= cfg.watchdog_s)
+
+
+def _empty_verdict(roster: RosterState, now: float) -> Verdict:
+    stamp = roster.rec.msg.stamp  # type: ignore[union-attr]  # cell_empty checked it
+    return Verdict("CONTINUE", "cell_empty", "the cameras see nobody", data_age_s=now - stamp, data_stamp=stamp)
+
+
 def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsules, cfg: ShieldSettings) -> Verdict | None:
     """Phase-1 verdict for one key: trust checks, then the clearance over [age, age + T_r + T_s]
     against the static robot envelope."""
@@ -108,17 +130,21 @@ def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsu
 
 
 def decide(streams: list[StreamState], now: float, now_mono: float, producer_alive: bool,
-           robot: RobotCapsules, cfg: ShieldSettings) -> tuple[Verdict, list[Verdict]]:
-    """The cell's verdict (worst person; STOP without data or producer) and each person's verdict."""
+           robot: RobotCapsules, cfg: ShieldSettings, roster: RosterState | None = None) -> tuple[Verdict, list[Verdict]]:
+    """The cell's verdict (worst person; STOP without data or producer, CONTINUE for a cell the roster
+    says is empty) and each person's verdict."""
     verdicts = [v for v in (assess_stream(s, now, now_mono, robot, cfg) for s in streams) if v is not None]
     clearances = [v.clearance_m for v in verdicts if v.clearance_m is not None]
     ages = [v.data_age_s for v in verdicts if v.data_age_s is not None]
     summary: dict[str, Any] = dict(clearance_m=min(clearances) if clearances else None,
                                    data_age_s=max(ages) if ages else None,
                                    data_stamp=min((v.data_stamp for v in verdicts if v.data_stamp), default=0.0))
+    producer_ok = producer_alive or not cfg.require_producer
     if not verdicts:
+        if producer_ok and cell_empty(roster, now, now_mono, cfg):
+            return _empty_verdict(roster, now), verdicts  # type: ignore[arg-type]
         return Verdict("STOP", "no_data", "no occupancy received", **summary), verdicts
-    if cfg.require_producer and not producer_alive:
+    if not producer_ok:
         return Verdict("STOP", "producer_lost", f"no '{cfg.producer_service}' liveliness token", **summary), verdicts
     # Worst state first; among equals a trust failure (no clearance) before the smallest clearance.
     worst = max(verdicts, key=lambda v: (SEVERITY[v.state], v.clearance_m is None, -(v.clearance_m or 0.0)))
@@ -130,7 +156,8 @@ WORST_CASE_REASONS = frozenset({"stale", "watchdog", "rejected", "producer_lost"
 
 
 def decide_verified(streams: list[StreamState], now: float, now_mono: float, producer_alive: bool,
-                    failsafe: Failsafe, state: PathState, cfg: ShieldSettings) -> tuple[Verdict, CycleResult | None]:
+                    failsafe: Failsafe, state: PathState, cfg: ShieldSettings,
+                    roster: RosterState | None = None) -> tuple[Verdict, CycleResult | None]:
     """Issue-7 cycle: trust checks, then the failsafe candidates verified against the trusted sets.
 
     ``degraded_policy='stop'`` (default): any trust failure -> STOP on the last verified plan (no new
@@ -161,6 +188,9 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
     summary: dict[str, Any] = dict(data_age_s=max(ages) if ages else None,
                                    data_stamp=min((t.data_stamp for t in trusted), default=0.0))
     if not trusted and not failures:
+        if (producer_alive or not cfg.require_producer) and cell_empty(roster, now, now_mono, cfg):
+            res = failsafe.cycle(state, [], max_level=1.0)  # nobody to verify against: the fastest candidate
+            return _empty_verdict(roster, now), res  # type: ignore[arg-type]
         return Verdict("STOP", "no_data", "no occupancy received", **summary), None
     if failures and (cfg.degraded_policy == "stop" or not trusted or
                      any(f.reason not in WORST_CASE_REASONS for f in failures)):

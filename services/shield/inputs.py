@@ -3,16 +3,16 @@
 The shield trusts nothing it cannot check: the Inbox rejects malformed, wrong-shaped, NaN, stale and
 out-of-order messages (counted by reason); this subclass also remembers *when* and *on which key* a
 message was rejected, because a rejected newest message means the newest information is missing,
-so the older valid one must not keep the robot going."""
+so the older valid one must not keep the robot going. The same holds for the producer's roster (RosterInbox)."""
 from __future__ import annotations
 
 import threading
 import time
 from dataclasses import dataclass
 
-from shared.inbox import Inbox, Received
+from shared.inbox import Inbox, M, Received
 from shared.keys import chunk
-from shared.messages import Occupancy
+from shared.messages import Occupancy, Roster
 
 
 @dataclass(frozen=True)
@@ -25,15 +25,23 @@ class StreamState:
     last_reject_mono: float | None
 
 
-class OccupancyInbox(Inbox[Occupancy]):
-    """Inbox of Occupancy that also records the last rejection per key."""
+@dataclass(frozen=True)
+class RosterState:
+    """The producer's roster key: its newest valid Roster (or None) and its newest rejection (monotonic s)."""
+
+    rec: Received[Roster] | None
+    last_reject_mono: float | None
+
+
+class RejectAwareInbox(Inbox[M]):
+    """Inbox that also records the last rejection per key."""
 
     def __init__(self, *args: object, **kwargs: object) -> None:
         self._rej_lock = threading.Lock()
         self._rejected: dict[str, float] = {}
         super().__init__(*args, **kwargs)  # type: ignore[arg-type]
 
-    def handle(self, key: str, payload: bytes) -> Received[Occupancy] | None:
+    def handle(self, key: str, payload: bytes) -> Received[M] | None:
         rec = super().handle(key, payload)
         if rec is None:
             with self._rej_lock:
@@ -45,16 +53,32 @@ class OccupancyInbox(Inbox[Occupancy]):
         with self._rej_lock:
             self._rejected.pop(key, None)
 
+    def rejections(self) -> dict[str, float]:
+        with self._rej_lock:
+            return dict(self._rejected)
+
+
+class OccupancyInbox(RejectAwareInbox[Occupancy]):
+    """Occupancy of every person, with the last rejection per key."""
+
     def streams(self) -> list[StreamState]:
         latest = self.latest()
-        with self._rej_lock:
-            rejected = dict(self._rejected)
+        rejected = self.rejections()
         out = []
         for key in sorted(set(latest) | set(rejected)):
             rec = latest.get(key)
             human = rec.msg.human if rec is not None else _human_of(key)
             out.append(StreamState(key, human, rec, rejected.get(key)))
         return out
+
+
+class RosterInbox(RejectAwareInbox[Roster]):
+    """The producer's roster (one key)."""
+
+    def state(self) -> RosterState:
+        latest = list(self.latest().values())
+        rejected = list(self.rejections().values())
+        return RosterState(max(latest, key=lambda r: r.t_rx_mono, default=None), max(rejected, default=None))
 
 
 def _human_of(key: str) -> str:

@@ -14,14 +14,14 @@ from services.shield import panda
 from services.shield.cell import build_cell
 from services.shield.config import ShieldSettings
 from services.shield.decision import Verdict, decide, decide_verified
-from services.shield.inputs import OccupancyInbox, StreamState
+from services.shield.inputs import OccupancyInbox, RosterInbox, RosterState, StreamState
 from services.shield.robot import RobotInterface, SimulatedRobot
 from services.shield.ssm import protective_separation_distance
 from services.shield.workspace import RobotCapsules, parse_workspace
 from shared import keys
 from shared.codec import encode
 from shared.liveliness import AliveWatcher
-from shared.messages import Occupancy, ShieldCommand, ShieldStatus
+from shared.messages import Occupancy, Roster, ShieldCommand, ShieldStatus
 from shared.metrics import CycleTimer
 from shared.service import ServiceContext
 from shared.zenoh_session import safety_publisher
@@ -51,8 +51,9 @@ class WorkspaceMode:
         self.cfg = cfg
         self.robot = parse_workspace(cfg.workspace)
 
-    def tick(self, streams: list[StreamState], now: float, mono: float, alive: bool, dt: float) -> Tick:
-        v, _ = decide(streams, now, mono, alive, self.robot, self.cfg)
+    def tick(self, streams: list[StreamState], now: float, mono: float, alive: bool, dt: float,
+             roster: RosterState | None = None) -> Tick:
+        v, _ = decide(streams, now, mono, alive, self.robot, self.cfg, roster)
         return Tick(v, OVERRIDE.get(v.state, self.cfg.slow_override), EMPTY_T, EMPTY_Q, self.robot)
 
 
@@ -64,9 +65,11 @@ class PandaMode:
         self.cell = build_cell(cfg)
         self.robot: RobotInterface = robot or SimulatedRobot(self.cell.path)
 
-    def tick(self, streams: list[StreamState], now: float, mono: float, alive: bool, dt: float) -> Tick:
+    def tick(self, streams: list[StreamState], now: float, mono: float, alive: bool, dt: float,
+             roster: RosterState | None = None) -> Tick:
         self.robot.step(dt)
-        verdict, res = decide_verified(streams, now, mono, alive, self.cell.failsafe, self.robot.path_state(), self.cfg)
+        verdict, res = decide_verified(streams, now, mono, alive, self.cell.failsafe, self.robot.path_state(), self.cfg,
+                                       roster)
         if res is not None and res.plan is not None:
             self.robot.execute(res.plan)
         override = res.level if res is not None and res.plan is not None else 0.0
@@ -128,6 +131,8 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
     sp = sp_iso(cfg)
     inbox = OccupancyInbox(ctx.session, keys.ALL_OCCUPANCY, Occupancy, counters,
                            max_age_s=cfg.max_data_age_s, name="occupancy", logger=log)
+    rosters = RosterInbox(ctx.session, keys.OCCUPANCY_ROSTER, Roster, counters, max_age_s=cfg.max_data_age_s,
+                          name="roster", logger=log)
     alive = AliveWatcher(ctx.session)
     pub_cmd = safety_publisher(ctx.session, keys.shield_command(cfg.robot))
     pub_status = safety_publisher(ctx.session, keys.shield_status(cfg.robot))
@@ -145,7 +150,8 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
             start = time.monotonic()
             now = time.time()
             streams = inbox.streams()
-            tick = mode.tick(streams, now, start, alive.service_alive(cfg.producer_service), (n - n_prev) * cfg.cycle_s)
+            tick = mode.tick(streams, now, start, alive.service_alive(cfg.producer_service), (n - n_prev) * cfg.cycle_s,
+                             rosters.state())
             n_prev = n
             verdict = tick.verdict
             pub_cmd.put(encode(make_command(cfg, n, now, tick)))
@@ -184,6 +190,7 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
         p50, p99 = timer.percentiles_ms()
         log.info("cycle p50 %.3f ms p99 %.3f ms, overruns %d", p50, p99, timer.overruns)
         inbox.undeclare()
+        rosters.undeclare()
         alive.undeclare()
         pub_cmd.undeclare()
         pub_status.undeclare()

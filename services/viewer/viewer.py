@@ -12,7 +12,7 @@ from foxglove.messages import SceneUpdate
 
 from services.viewer import scene
 from shared import keys
-from shared.messages import Calibration, Frame, Occupancy, Pose3D, ShieldCommand, ShieldStatus, WireModel
+from shared.messages import Calibration, Frame, Occupancy, Pose3D, Roster, ShieldCommand, ShieldStatus, WireModel
 from shared.metrics import Counters
 
 log = logging.getLogger(__name__)
@@ -117,7 +117,7 @@ class Viewer:
 KEY_TYPES: list[tuple[str, type[WireModel]]] = [
     (keys.ALL_FRAMES, Frame), (keys.ALL_POSE3D, Pose3D), (keys.ALL_OCCUPANCY, Occupancy),
     ("hrc/shield/*/status", ShieldStatus), ("hrc/shield/*/command", ShieldCommand),
-    (keys.CALIBRATION, Calibration),
+    (keys.CALIBRATION, Calibration), (keys.POSE_ROSTER, Roster), (keys.OCCUPANCY_ROSTER, Roster),
 ]
 
 

@@ -145,7 +145,7 @@ def test_rays_that_explain_a_track_or_miss_the_zone_start_nothing():
     assert not step.provisional_started and step.outside_zone == 1 and not tr.provisional
     off = PersonTracker(gate_m=0.5, gate_speed_mps=2.5, expire_s=1.0)  # no guard: the old behaviour
     step = off.step(0.0, [], [ray_through(a)])
-    assert not step.provisional_started and off.live_ids() == []
+    assert not step.provisional_started and step.unguarded == 1 and off.live_ids() == []
 
 
 def test_person_first_seen_in_one_view_publishes_ood_then_keeps_the_id():

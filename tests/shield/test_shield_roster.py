@@ -1,0 +1,88 @@
+"""An empty cell: the shield may run the robot only on a fresh roster that names nobody (pure decision)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from services.shield.braking import PathState
+from services.shield.cell import build_cell
+from services.shield.config import ShieldSettings
+from services.shield.decision import cell_empty, decide, decide_verified
+from services.shield.inputs import RosterInbox, RosterState
+from services.shield.workspace import RobotCapsules
+from shared import keys
+from shared.codec import encode
+from shared.inbox import Received
+from shared.messages import Roster
+from shared.metrics import Counters
+from tests.shield.factory import person_occupancy, stream
+
+CFG = ShieldSettings(require_producer=True)
+FS = build_cell(CFG).failsafe
+MOVING = PathState(1.0, 1.0, 0.0)
+ROBOT = RobotCapsules(np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]), np.array([0.1]))
+MONO = 100.0
+
+
+def roster(age: float = 0.02, humans=(), unaccounted: int = 0, rx_ago: float = 0.01,
+           reject_ago: float | None = None) -> RosterState:
+    now = time.time()
+    msg = Roster(seq=1, stamp=now - age, humans=list(humans), unaccounted=unaccounted, source="test")
+    return RosterState(Received(keys.OCCUPANCY_ROSTER, msg, now, MONO - rx_ago),
+                       None if reject_ago is None else MONO - reject_ago)
+
+
+def both(streams, r, alive=True):
+    now = time.time()
+    v1, _ = decide(streams, now, MONO, alive, ROBOT, CFG, r)
+    v2, res = decide_verified(streams, now, MONO, alive, FS, MOVING, CFG, r)
+    return v1, v2, res
+
+
+def test_fresh_empty_roster_lets_the_robot_run_at_full_speed():
+    v1, v2, res = both([], roster())
+    assert v1.state == v2.state == "CONTINUE" and v1.reason == v2.reason == "cell_empty"
+    assert res is not None and res.plan is not None and res.level == 1.0
+    assert 0.0 < v2.data_age_s < 0.1 and v2.data_stamp > 0
+
+
+@pytest.mark.parametrize("why, r, alive", [
+    ("no roster", None, True),
+    ("someone in it", roster(humans=["h3"]), True),
+    ("a detection nobody accounts for", roster(unaccounted=1), True),
+    ("capture too old", roster(age=CFG.max_data_age_s + 0.01), True),
+    ("capture ahead of the clock", roster(age=-CFG.max_future_s - 0.05), True),
+    ("no roster for longer than the watchdog", roster(rx_ago=CFG.watchdog_s + 0.01), True),
+    ("newest roster rejected", roster(reject_ago=0.0), True),
+    ("producer lost", roster(), False),
+])
+def test_anything_short_of_a_fresh_empty_roster_stops(why, r, alive):
+    v1, v2, res = both([], r, alive)
+    assert v1.state == v2.state == "STOP", why
+    assert v1.reason in ("no_data", "producer_lost") and v2.reason in ("no_data", "producer_lost"), why
+
+
+def test_an_empty_roster_never_overrides_an_occupancy():
+    now = time.time()
+    near = stream(person_occupancy(0.4, stamp=now - 0.03), t_rx_mono=MONO - 0.01)
+    v1, v2, _ = both([near], roster())
+    assert v1.state == v2.state == "STOP" and v1.reason != "cell_empty" and v2.reason != "cell_empty"
+    rejected = stream(None, t_rx_mono=0.0, reject_mono=MONO - 0.01)  # garbage on a person's key just now
+    v1, v2, _ = both([rejected], roster())
+    assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "rejected"
+
+
+def test_roster_inbox_keeps_the_newest_and_its_rejections():
+    inbox = RosterInbox(None, keys.OCCUPANCY_ROSTER, Roster, Counters(), max_age_s=CFG.max_data_age_s)
+    assert inbox.state().rec is None and not cell_empty(inbox.state(), time.time(), time.monotonic(), CFG)
+    msg = Roster(seq=0, stamp=time.time(), humans=[], unaccounted=0, source="test")
+    inbox.handle(keys.OCCUPANCY_ROSTER, encode(msg))
+    assert cell_empty(inbox.state(), time.time(), time.monotonic(), CFG)
+    inbox.handle(keys.OCCUPANCY_ROSTER, b"\x93garbage")
+    st = inbox.state()
+    assert st.rec is not None and st.last_reject_mono is not None
+    assert not cell_empty(st, time.time(), time.monotonic(), CFG)  # the newest information is missing
+    inbox.handle(keys.OCCUPANCY_ROSTER, encode(msg.model_copy(update={"seq": 1, "stamp": time.time()})))
+    assert cell_empty(inbox.state(), time.time(), time.monotonic(), CFG)
