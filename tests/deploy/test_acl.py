@@ -56,7 +56,7 @@ def acl_router(tmp_path_factory: pytest.TempPathFactory):
                 if proc.poll() is not None or time.monotonic() > deadline:
                     out = proc.stdout.read().decode() if proc.stdout else ""
                     pytest.fail(f"router with {cfg} did not come up: {out[-2000:]}")
-        for u in ("motion", "shield", "camera", "viewer"):
+        for u in ("motion", "shield", "camera", "viewer", "pose2d"):
             sessions[u] = _open(ep, u, creds[u])
         yield ep, creds, sessions
     finally:
@@ -112,6 +112,26 @@ def test_only_motion_puts_occupancy_and_only_shield_puts_commands(acl_router) ->
     # others' never (the subscriber is its own session: a session delivers its own puts locally).
     assert sorted(got_occ) == sorted(b"motion#%d" % i for i in range(10)), got_occ
     assert sorted(got_cmd) == sorted(b"shield#%d" % i for i in range(10)), got_cmd
+
+
+def test_only_motion_puts_the_occupancy_roster_and_only_pose2d_the_pose_roster(acl_router) -> None:
+    """An empty occupancy roster lets the shield run the robot, so nobody but motion may put one."""
+    _, _, s = acl_router
+    col = Collector()
+    sub = s["observer"].declare_subscriber("hrc/roster/**", col)
+    try:
+        time.sleep(0.5)
+        occ, pose = keys.OCCUPANCY_ROSTER, keys.POSE_ROSTER
+        _put_rounds([
+            (s["motion"], occ, b"motion"), (s["pose2d"], occ, b"pose2d"), (s["camera"], occ, b"camera"),
+            (s["viewer"], occ, b"viewer"), (s["pose2d"], pose, b"pose2d-pose"), (s["camera"], pose, b"camera-pose"),
+        ])
+        time.sleep(0.5)
+        got_occ, got_pose = col.payloads(occ), col.payloads(pose)
+    finally:
+        sub.undeclare()
+    assert sorted(got_occ) == sorted(b"motion#%d" % i for i in range(10)), got_occ
+    assert sorted(got_pose) == sorted(b"pose2d-pose#%d" % i for i in range(10)), got_pose
 
 
 def test_service_puts_its_own_keys(acl_router) -> None:
