@@ -138,3 +138,19 @@ def test_shared_3d_offset_gives_cross_view_correlation():
         return estimate_cross_view(np.concatenate(rows)).r12
     assert np.abs(r12(0.03)).max() > 0.3
     assert np.abs(r12(0.0)).max() < 0.05  # independent views: ~0 within sampling noise (7.8k rows)
+
+
+def test_person_outside_a_view_is_not_detected_there_and_the_other_view_is_unchanged():
+    """No joint in the image: no detection (a real detector sees nothing), and the random stream of the
+    other views stays the same, so the rest of a simulation does not move."""
+    calib = rig()
+    s = Pose2DSettings(seed=3, ood_rate=0.0)
+    a, b = SimulatedDetector(s, calib), SimulatedDetector(s, calib)
+    t0 = time.time() - 1.0
+    for k in range(20):
+        tr = sim_truth(calib, STANDING, k, stamp=t0 + 0.04 * k)
+        gone = tr.model_copy(update={"in_view": np.stack([tr.in_view[0], np.zeros_like(tr.in_view[1])])})
+        da = a.detect(StereoInput(tr.stamp, k, ("left", "right"), truth=tr))
+        db = b.detect(StereoInput(tr.stamp, k, ("left", "right"), truth=gone))
+        assert len(da["right"]) == 1 and db["right"] == []
+        assert len(db["left"]) == 1 and np.array_equal(da["left"][0].keypoints, db["left"][0].keypoints)
