@@ -131,6 +131,7 @@ class Track:
     seq: int = 0
     last_valid_mono: float = 0.0  # monotonic time of the last valid pose (creation time before one)
     last_seen_mono: float = 0.0  # ... of the last pose3d of any kind: pose2d still reports the person
+    last_pose_stamp: float = -math.inf  # capture stamp of the last pose3d of any kind
     expires: bool = True  # tracks found via '*' expire; configured ids persist
     monitor: ConformalMonitor | None = None  # conformal mode: the online drift monitor of its sets
 
@@ -215,9 +216,19 @@ class MotionService:
             self.pub_roster.undeclare()
 
     def relay_roster(self, msg: Roster) -> None:
-        """pose2d's roster for the shield: its ids plus every person this service still holds sets for
-        (an expiring track keeps its key until the DELETE), so an empty roster here means no key is left."""
-        humans = sorted(set(msg.humans) | set(self.tracks))
+        """pose2d's roster for the shield: its ids plus every person this service still holds sets for,
+        so an empty roster here means no key is left. A person pose2d no longer lists in a roster newer
+        than their last pose3d has left its tracks (pose2d dropped them ``track_expire_s`` after the
+        cameras last saw them, or merged them into another id): their keys are deleted now, without
+        waiting for this service's own ``track_expire_s`` (which remains for a pose2d gone silent)."""
+        listed = set(msg.humans)
+        for human, track in list(self.tracks.items()):
+            if track.expires and human not in listed and msg.stamp > track.last_pose_stamp:
+                self._drop(human, track)
+                self.counters.inc("tracks.left")
+                self.log.info("human %s left: not in pose2d's roster of %.3f (last pose3d %.3f)", human, msg.stamp,
+                              track.last_pose_stamp)
+        humans = sorted(listed | set(self.tracks))
         self.pub_roster.put(encode(Roster(seq=self.roster_seq, stamp=msg.stamp, humans=humans,
                                           unaccounted=msg.unaccounted, source=msg.source)))
         self.roster_seq += 1
@@ -236,6 +247,7 @@ class MotionService:
             track = self._track(msg.human, rec.t_rx_mono)
             self.log.info("tracking human %s", msg.human)
         track.last_seen_mono = rec.t_rx_mono
+        track.last_pose_stamp = max(track.last_pose_stamp, msg.stamp)
         stamp = msg.stamp
         if track.last_stamp is not None:
             n = round((stamp - track.last_stamp) * self.s.rate_hz)
@@ -265,14 +277,17 @@ class MotionService:
         invalid sets (deleting it would let a shield decide on the other people alone)."""
         for human, track in list(self.tracks.items()):
             if track.expires and now - track.last_seen_mono > self.s.track_expire_s:
-                track.pub_occ.delete()
-                track.pub_pred.delete()
-                track.pub_occ.undeclare()
-                track.pub_pred.undeclare()
-                del self.tracks[human]
+                self._drop(human, track)
                 self.counters.inc("tracks.expired")
                 self.log.info("human %s expired: no pose3d for %.1f s (last valid pose %.1f s ago)", human,
                               now - track.last_seen_mono, now - track.last_valid_mono)
+
+    def _drop(self, human: str, track: Track) -> None:
+        track.pub_occ.delete()
+        track.pub_pred.delete()
+        track.pub_occ.undeclare()
+        track.pub_pred.undeclare()
+        del self.tracks[human]
 
     def watchdog(self, now: float) -> None:
         self.expire(now)

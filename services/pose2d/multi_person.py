@@ -71,6 +71,10 @@ class MultiPersonEstimator:
         for tid in step.promoted:
             self.counters.inc("tracking.promoted")
             self.log.info("track %s triangulated at seq=%d (was provisional)", tid, tick.seq)
+        for tid in step.merged:
+            self.counters.inc("tracking.provisional_merged")
+            self.log.info("provisional track %s merged at seq=%d: a triangulated person's track explains it", tid,
+                          tick.seq)
         if step.outside_zone:
             self.counters.inc("tracking.single_view_outside_zone", step.outside_zone)
         for tid in step.expired:

@@ -39,6 +39,18 @@ class ViewRay:
         along = max(float(v @ self.direction), 0.0)
         return float(np.linalg.norm(v - along * self.direction))
 
+    def distance_to_ray(self, other: ViewRay) -> float:
+        """Closest distance (m) between the two half-lines: where two cameras' rays of one person meet."""
+        w = self.origin - other.origin
+        b = float(self.direction @ other.direction)
+        d, e = float(self.direction @ w), float(other.direction @ w)
+        den = 1.0 - b * b
+        if den > 1e-12:  # the lines' closest points, if both lie in front of their cameras
+            t, u = (b * e - d) / den, (e - b * d) / den
+            if t >= 0.0 and u >= 0.0:
+                return float(np.linalg.norm(w + t * self.direction - u * other.direction))
+        return min(other.distance(self.origin), self.distance(other.origin))  # else on a boundary (convex)
+
     def angle_to(self, other: ViewRay) -> float:
         """Angle (rad) between the two directions."""
         return float(np.arccos(np.clip(self.direction @ other.direction, -1.0, 1.0)))

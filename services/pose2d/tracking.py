@@ -17,11 +17,13 @@ and spawns nothing.
 
 A ray that neither sights an unmatched track nor passes within the gate of a track matched this tick is a
 person nobody has triangulated. With a guard zone (single_view.GuardZone) such a ray, if it crosses the zone,
-starts a provisional track: no position, only its last ray, published as OOD ``single_view`` so the shield
-stops. Later rays of the same camera within the angle one step can move a person's ray (at
-:data:`NEAREST_DEPTH_M` from the camera) keep it, and it expires like any track. The first 3D observation
-no track takes that lies within the gate of its ray inherits its id, so the person's occupancy key goes on
-without the motion service seeing an id vanish (which it would answer with ``input_missing`` sets).
+starts a provisional track: no position, only its last ray per camera, published as OOD ``single_view`` so
+the shield stops. Later rays keep it: of the same camera within the angle one step can turn a person's ray
+(at :data:`NEAREST_DEPTH_M` from the camera), of another camera passing within the gate of its ray (two
+views of one person whose pair association failed); it expires like any track. The first 3D observation no
+track takes that lies within the gate of one of its rays inherits its id, so the person keeps one occupancy
+key; a provisional track a track matched this tick explains the same way is merged into it (dropped: one
+person, one id).
 """
 from __future__ import annotations
 
@@ -56,12 +58,16 @@ class PersonTrack:
 
 @dataclass
 class ProvisionalTrack:
-    """A person one view sees and nobody has triangulated: no position, the last viewing ray only."""
+    """A person one view sees and nobody has triangulated: no position, the last viewing ray per camera."""
 
     id: str
-    ray: ViewRay
+    rays: dict[str, ViewRay]
     created: float
     last_sighted: float
+
+    def distance(self, point: np.ndarray) -> float:
+        """Distance (m) of a world point from the nearest of its rays."""
+        return min(r.distance(point) for r in self.rays.values())
 
 
 @dataclass(frozen=True)
@@ -77,8 +83,9 @@ class TrackStep:
     unseen in 3D this tick (``single_view``: those of them a single-view ray sighted), the ids that just
     expired, and the ids started this tick; the live provisional ids (``provisional``, of which
     ``provisional_started`` are new), the provisional ids a 3D observation took over (``promoted``), and
-    the unexplained rays that started nothing because they miss the guard zone (``outside_zone``) or
-    because there is no guard (``unguarded``)."""
+    the provisional ids dropped because a matched track explains them (``merged``), and the unexplained
+    rays that started nothing because they miss the guard zone (``outside_zone``) or because there is no
+    guard (``unguarded``)."""
 
     ids: list[str | None]
     missing: list[str] = field(default_factory=list)
@@ -88,6 +95,7 @@ class TrackStep:
     provisional: list[str] = field(default_factory=list)
     provisional_started: list[str] = field(default_factory=list)
     promoted: list[str] = field(default_factory=list)
+    merged: list[str] = field(default_factory=list)
     outside_zone: int = 0
     unguarded: int = 0
 
@@ -164,6 +172,7 @@ class PersonTracker:
                 out.missing.append(t.id)
                 if t.id in sighted:
                     out.single_view.append(t.id)
+        self._merge(stamp, matched, out)
         self._provisional_step(stamp, unexplained, out)
         for i, o in enumerate(obs):
             if ids[i] is None and o.centroid is not None:
@@ -183,7 +192,7 @@ class PersonTracker:
         cost = np.full((len(free), len(prov)), INFEASIBLE)
         for a, i in enumerate(free):
             for b, p in enumerate(prov):
-                d = p.ray.distance(obs[i].centroid)  # type: ignore[arg-type]
+                d = p.distance(obs[i].centroid)  # type: ignore[arg-type]
                 if d <= self._ray_gate(p, stamp):
                     cost[a, b] = d
         for a, b in zip(*linear_sum_assignment(cost)):
@@ -195,25 +204,26 @@ class PersonTracker:
                 out.promoted.append(p.id)
                 seen.add(p.id)
 
+    def _merge(self, stamp: float, matched: list[PersonTrack], out: TrackStep) -> None:
+        """Provisional tracks with a ray within the gate of a track matched this tick are that person."""
+        for p in list(self.provisional.values()):
+            if any(p.distance(t.centroid) <= self._ray_gate(p, stamp) for t in matched):
+                del self.provisional[p.id]
+                out.merged.append(p.id)
+
     def _provisional_step(self, stamp: float, rays: list[ViewRay], out: TrackStep) -> None:
-        """Unexplained rays keep the nearest provisional track of their camera (within the angle one step
-        can turn a ray) or, crossing the guard zone, start one; provisional tracks unsighted for
-        ``expire_s`` expire."""
+        """Unexplained rays keep a provisional track (the same camera's nearest within the angle one step
+        can turn a ray, else another camera's nearest whose ray passes within the gate) or, crossing the
+        guard zone, start one; provisional tracks unsighted for ``expire_s`` expire."""
         for ray in rays:
-            best = None
-            for p in self.provisional.values():
-                if p.ray.cam != ray.cam:
-                    continue
-                ang = ray.angle_to(p.ray)
-                if ang <= np.arctan2(self._ray_gate(p, stamp), NEAREST_DEPTH_M) and (best is None or ang < best[0]):
-                    best = (ang, p)
-            if best is not None:
-                best[1].ray, best[1].last_sighted = ray, stamp
+            p = self._sighted_provisional(ray, stamp)
+            if p is not None:
+                p.rays[ray.cam], p.last_sighted = ray, stamp
             elif self.guard is None:
                 out.unguarded += 1
             elif self.guard.crossed_by(ray):
                 tid = self._new_id()
-                self.provisional[tid] = ProvisionalTrack(tid, ray, stamp, stamp)
+                self.provisional[tid] = ProvisionalTrack(tid, {ray.cam: ray}, stamp, stamp)
                 out.provisional_started.append(tid)
             else:
                 out.outside_zone += 1
@@ -223,6 +233,24 @@ class PersonTracker:
                 out.expired.append(p.id)
             else:
                 out.provisional.append(p.id)
+
+    def _sighted_provisional(self, ray: ViewRay, stamp: float) -> ProvisionalTrack | None:
+        same: tuple[float, ProvisionalTrack] | None = None
+        other: tuple[float, ProvisionalTrack] | None = None
+        for p in self.provisional.values():
+            gate = self._ray_gate(p, stamp)
+            mine = p.rays.get(ray.cam)
+            if mine is not None:
+                ang = ray.angle_to(mine)
+                if ang <= np.arctan2(gate, NEAREST_DEPTH_M) and (same is None or ang < same[0]):
+                    same = (ang, p)
+            for cam, r in p.rays.items():
+                if cam != ray.cam:
+                    d = ray.distance_to_ray(r)
+                    if d <= gate and (other is None or d < other[0]):
+                        other = (d, p)
+        best = same or other
+        return best[1] if best is not None else None
 
     def _sight(self, unmatched: list[PersonTrack], matched: list[PersonTrack], rays: Sequence[ViewRay],
                stamp: float) -> tuple[set[str], list[ViewRay]]:

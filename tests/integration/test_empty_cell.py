@@ -86,9 +86,9 @@ def test_empty_cell_runs_person_stops_gone_runs_again(router_endpoint, client_fa
         [(s.state, s.reason) for s in inside[:5]]
     gone = [(t - t_left, s) for ph, t, s in st if ph == "gone"]
     running = [dt for dt, s in gone if s.reason.startswith("cell_empty")]
-    # pose2d drops the track 0.5 s after the last sighting, motion deletes its key 1.0 s later: the robot
-    # stays stopped that long, then runs
-    assert running and 1.2 < running[0] < 3.0, running[:3]
+    # pose2d drops the track 0.5 s after the last sighting; motion deletes its key at the next roster (not
+    # after its own 1.0 s expiry): the robot stays stopped that long, then runs
+    assert running and 0.4 < running[0] < 1.5, running[:3]
     assert all(s.state == "STOP" for dt, s in gone if dt < running[0])
     after = [s.state for dt, s in gone if dt > running[0] + 0.3]
     # (a roster later than the shield's 80 ms watchdog on a busy host stops a cycle: safe, and rare)

@@ -186,3 +186,47 @@ def test_guard_off_or_zone_elsewhere_publishes_nobody_for_a_one_view_person():
             assert est.estimate(tick, det.detect(tick), "simulated") == []
         if s.single_view_guard:
             assert est.counters.get("tracking.single_view_outside_zone") == 10
+
+
+def test_ray_to_ray_distance():
+    a = ViewRay("a", np.array([0.0, -4.0, 1.0]), np.array([0.0, 1.0, 0.0]))
+    b = ViewRay("b", np.array([4.0, 0.0, 1.5]), np.array([-1.0, 0.0, 0.0]))
+    assert a.distance_to_ray(b) == pytest.approx(0.5) and b.distance_to_ray(a) == pytest.approx(0.5)
+    behind = ViewRay("b", np.array([4.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))  # looks away: meet behind it
+    assert a.distance_to_ray(behind) == pytest.approx(4.0)  # its origin to a's line
+    parallel = ViewRay("b", np.array([1.0, -4.0, 1.0]), np.array([0.0, 1.0, 0.0]))
+    assert a.distance_to_ray(parallel) == pytest.approx(1.0)
+
+
+def test_the_other_camera_sights_the_same_provisional_track_and_a_triangulated_person_absorbs_it():
+    tr = PersonTracker(gate_m=0.5, gate_speed_mps=2.5, expire_s=1.0, guard=GuardZone())
+    p = np.array([0.5, 1.0, 1.0])
+    right_cam = np.array([1.0, -4.0, 1.2])
+
+    def left(q):
+        return ray_through(q, origin=(-1.0, -4.0, 1.2))
+
+    def right(q):
+        return ViewRay("right", right_cam, (q - right_cam) / np.linalg.norm(q - right_cam))
+
+    (pid,) = tr.step(0.0, [], [left(p)]).provisional_started
+    step = tr.step(0.04, [], [right(p + [0.05, 0.0, 0.0])])  # the other view, association failed: same person
+    assert step.provisional == [pid] and not step.provisional_started
+    step = tr.step(0.08, [], [left(p), right(p)])
+    assert step.provisional == [pid] and not step.provisional_started
+    # someone the right view sees elsewhere (63 deg off p's ray, its ray meets the left one behind the cameras)
+    q = np.array([5.0, -2.0, 1.0])
+    (qid,) = tr.step(0.12, [], [left(p), right(q)]).provisional_started
+    a = np.array([-2.0, 0.0, 1.0])
+    step = tr.step(0.16, [Observation(a)], [left(p), right(q)])
+    (aid,) = step.started  # a third person, triangulated at once
+    assert tr.live_ids() == sorted([aid, pid, qid])
+    step = tr.step(0.2, [Observation(a), Observation(p)], [right(q)])
+    assert step.ids == [aid, pid] and step.promoted == [pid] and qid in step.provisional
+    t, target = 0.2, np.array([3.0, -3.0, 1.1])  # on q's ray: a walks there at 7.5 m/s
+    while not step.merged:
+        t += 0.04
+        a = a + np.clip(target - a, -0.3, 0.3)
+        step = tr.step(t, [Observation(a), Observation(p)], [right(q)])
+        assert step.ids == [aid, pid] and t < 1.0
+    assert step.merged == [qid] and tr.live_ids() == sorted([aid, pid])

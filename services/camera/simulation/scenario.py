@@ -195,6 +195,17 @@ SCENARIOS: dict[str, Scenario] = {
             ),
             description="h0 does approach_reach; h1 approaches from 40 deg to 1.4 m, waits, steps back",
         ),
+        Scenario(
+            "enter_leave",
+            (HumanScript(start_distance=4.2, azimuth_deg=-60.0, phases=(
+                stand(7.0), walk(0.95, 1.2), reach(_REACH_TARGET, speed=2.0, arm="r"), hold(1.0),
+                retract(speed=1.5), step_back(distance=0.8, speed=0.8),
+            )),),
+            azimuth_jitter_deg=0.0,
+            description="the cell is empty for 7 s (the person waits outside both cameras' views, behind "
+                        "the rig), then they come in under the cameras, reach into the workspace, step back "
+                        "and walk out again",
+        ),
     )
 }
 
