@@ -60,7 +60,8 @@ class Pose2DSettings(BaseSettings):
     track_gate_speed_mps: float = Field(2.5, ge=0, le=10,
                                         description="the gate grows by this times the time since last seen (m/s)")
     track_expire_s: float = Field(1.0, gt=0, le=30,
-                                  description="a track unseen this long is dropped (its id publishes OOD until then)")
+                                  description="a track unseen this long is dropped (its id publishes OOD until then, so "
+                                  "the shield stops): how long a person neither camera sees any more holds the robot")
     single_view_guard: bool = Field(True, description="a person seen in one view only whom no track explains gets "
                                     "a provisional id publishing OOD 'single_view' (the shield stops) until both "
                                     "views see them; off: such a person is not published")
