@@ -172,7 +172,7 @@ class PersonTracker:
                 out.missing.append(t.id)
                 if t.id in sighted:
                     out.single_view.append(t.id)
-        self._merge(stamp, matched, out)
+        self._merge(matched, out)
         self._provisional_step(stamp, unexplained, out)
         for i, o in enumerate(obs):
             if ids[i] is None and o.centroid is not None:
@@ -204,10 +204,12 @@ class PersonTracker:
                 out.promoted.append(p.id)
                 seen.add(p.id)
 
-    def _merge(self, stamp: float, matched: list[PersonTrack], out: TrackStep) -> None:
-        """Provisional tracks with a ray within the gate of a track matched this tick are that person."""
+    def _merge(self, matched: list[PersonTrack], out: TrackStep) -> None:
+        """Provisional tracks with a ray within ``gate_m`` of a track matched this tick are that person. The
+        fixed gate, not one grown with the time since the last sighting: merging ends a stop, so it needs
+        the person where the ray last saw them."""
         for p in list(self.provisional.values()):
-            if any(p.distance(t.centroid) <= self._ray_gate(p, stamp) for t in matched):
+            if any(p.distance(t.centroid) <= self.gate_m for t in matched):
                 del self.provisional[p.id]
                 out.merged.append(p.id)
 

@@ -7,8 +7,9 @@ moved there from the world, ``robot_base``) is computed over the window
 rest T_r + T_s later, so the person's reachable set over that whole window must miss the robot.
 clearance <= stop_distance -> STOP, <= slow_distance -> SLOW, else CONTINUE. OOD / fallback sets are
 sound (ISO 13855 growth from the last valid pose) and are used, but never give CONTINUE. The cell's
-state is the worst over persons; no data at all, or a lost producer, is STOP, unless the producer's
-fresh roster says the cameras saw nobody (:func:`cell_empty`): then the robot may run at full speed."""
+state is the worst over persons; a lost producer is STOP; no occupancy at all is STOP too, unless the
+producer's fresh roster says the cameras saw nobody (:func:`cell_empty`): then the robot may run at full
+speed."""
 from __future__ import annotations
 
 from dataclasses import dataclass
