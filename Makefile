@@ -26,7 +26,7 @@ run: $(STAMP)
 ## their own venv (the real 2D backend is tested, not only the simulator)
 test: $(STAMP) $(YOLO_STAMP) compose-check
 	$(PY) -m pytest -q -p no:cacheprovider tests
-	YOLO_OFFLINE=1 YOLO_CONFIG_DIR=$(CURDIR)/out/ultralytics $(YOLO_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/pose2d/test_yolo_sigma.py tests/pose2d/test_slu_2d.py
+	YOLO_OFFLINE=1 YOLO_CONFIG_DIR=$(CURDIR)/out/ultralytics $(YOLO_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/pose2d/test_yolo_sigma.py tests/pose2d/test_slu_2d.py tests/pose2d/test_yolo_service.py
 
 compose-check: $(STAMP)
 	$(VENV)/bin/check-jsonschema --builtin-schema vendor.compose-spec compose.yaml deploy/compose.cameras.yaml
