@@ -10,7 +10,7 @@ import numpy as np
 
 from shared import keys
 from shared.codec import decode, encode
-from shared.messages import Roster, ShieldStatus
+from shared.messages import Roster, ShieldCommand, ShieldStatus
 from tests.integration.test_single_view_guard import _start
 from tests.pose2d.rig import STANDING, rig, sim_truth
 
@@ -93,3 +93,68 @@ def test_empty_cell_runs_person_stops_gone_runs_again(router_endpoint, client_fa
     after = [s.state for dt, s in gone if dt > running[0] + 0.3]
     # (a roster later than the shield's 80 ms watchdog on a busy host stops a cycle: safe, and rare)
     assert after and after.count("CONTINUE") >= 0.9 * len(after), after
+
+
+def test_empty_cell_stops_within_200_ms_when_cameras_or_pose2d_go_silent(router_endpoint, client_factory):
+    """Running on an empty-cell claim must end as fast as running on occupancy does (issue 2's 200 ms): the
+    claim is per capture, so silence upstream is no claim."""
+    calib = rig(distance=4.0, baseline=2.0)
+    session = client_factory()
+    queryable = session.declare_queryable(keys.CALIBRATION, lambda q: q.reply(keys.CALIBRATION, encode(calib)))
+    lock = threading.Lock()
+    cmds: list[tuple[float, ShieldCommand]] = []
+
+    def on_cmd(sample):
+        with lock:
+            cmds.append((time.monotonic(), decode(ShieldCommand, sample.payload.to_bytes())))
+
+    sub = session.declare_subscriber(keys.shield_command("panda"), on_cmd)
+    pub = session.declare_publisher(keys.sim_truth("p"))
+    procs = [_start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed"),
+             _start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
+                    "--slu", ""),
+             _start("services.shield", router_endpoint)]
+    seq = 0
+
+    def feed(seconds: float, until_empty: bool = False) -> bool:
+        nonlocal seq
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            truth = sim_truth(calib, STANDING + NEAR, seq, human="p")
+            pub.put(encode(truth.model_copy(update={"in_view": np.zeros_like(truth.in_view)})))
+            seq += 1
+            time.sleep(0.04)
+            with lock:
+                if until_empty and cmds and cmds[-1][1].reason.startswith("cell_empty"):
+                    return True
+        return False
+
+    def first_stop_after(t0: float) -> float:
+        with lock:
+            return next(t for t, c in cmds if t > t0 and c.state == "STOP") - t0
+
+    try:
+        assert feed(40.0, until_empty=True), "never ran in the empty cell"
+        feed(0.5)
+        t_silent = time.monotonic()  # the cameras go silent (no truth, so no stereo tick and no roster)
+        time.sleep(0.6)
+        camera_stop = first_stop_after(t_silent)
+        assert feed(5.0, until_empty=True), "did not resume once the cameras were back"
+        feed(0.5)
+        t_kill = time.monotonic()
+        procs[0].kill()
+        feed(0.6)
+        pose2d_stop = first_stop_after(t_kill)
+        with lock:
+            after = [c.state for t, c in cmds if t > t_kill + pose2d_stop]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        errs = [p.communicate(timeout=15)[1] for p in procs]
+        sub.undeclare()
+        queryable.undeclare()
+        pub.undeclare()
+    print(f"STOP after cameras silent {camera_stop*1e3:.0f} ms, after pose2d killed {pose2d_stop*1e3:.0f} ms")
+    assert camera_stop < 0.2 and pose2d_stop < 0.2, (camera_stop, pose2d_stop, [e[-1500:] for e in errs[1:]])
+    assert after and set(after) == {"STOP"}  # and it stays stopped
