@@ -11,7 +11,7 @@ import numpy as np
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Roster, ShieldCommand, ShieldStatus
-from tests.integration.test_single_view_guard import _start
+from tests.integration.procs import start, stop
 from tests.pose2d.rig import STANDING, rig, sim_truth
 
 STARTUP_S = 40.0
@@ -39,11 +39,11 @@ def test_empty_cell_runs_person_stops_gone_runs_again(router_endpoint, client_fa
             session.declare_subscriber("hrc/roster/*", on_roster)]
     pub = session.declare_publisher(keys.sim_truth("p"))
     procs = [
-        _start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed",
+        start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed",
                "--track-expire-s", "0.5"),
-        _start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
+        start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
                "--slu", "", "--max-anchor-age-s", "0.4", "--track-expire-s", "1.0"),
-        _start("services.shield", router_endpoint),
+        start("services.shield", router_endpoint),
     ]
     t_left = None
     try:
@@ -69,14 +69,8 @@ def test_empty_cell_runs_person_stops_gone_runs_again(router_endpoint, client_fa
             time.sleep(0.04)
         alive = [p.poll() is None for p in procs]
     finally:
-        for p in procs:
-            p.terminate()
-        errs = [p.communicate(timeout=15)[1] for p in procs]
-        for s in subs:
-            s.undeclare()
-        queryable.undeclare()
-        pub.undeclare()
-    assert all(alive), [e[-2000:] for e in errs]
+        errs = stop(procs, *subs, queryable, pub)
+    assert all(alive), errs
     with lock:
         st, ro = list(status), list(rosters)
     assert phase[0] == "done", f"no CONTINUE in the empty cell: {[(s.state, s.reason) for _, _, s in st[-3:]]}"
@@ -110,10 +104,10 @@ def test_empty_cell_stops_within_200_ms_when_cameras_or_pose2d_go_silent(router_
 
     sub = session.declare_subscriber(keys.shield_command("panda"), on_cmd)
     pub = session.declare_publisher(keys.sim_truth("p"))
-    procs = [_start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed"),
-             _start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
+    procs = [start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed"),
+             start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
                     "--slu", ""),
-             _start("services.shield", router_endpoint)]
+             start("services.shield", router_endpoint)]
     seq = 0
 
     def feed(seconds: float, until_empty: bool = False) -> bool:
@@ -148,13 +142,7 @@ def test_empty_cell_stops_within_200_ms_when_cameras_or_pose2d_go_silent(router_
         with lock:
             after = [c.state for t, c in cmds if t > t_kill + pose2d_stop]
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        errs = [p.communicate(timeout=15)[1] for p in procs]
-        sub.undeclare()
-        queryable.undeclare()
-        pub.undeclare()
+        errs = stop(procs, sub, queryable, pub)
     print(f"STOP after cameras silent {camera_stop*1e3:.0f} ms, after pose2d killed {pose2d_stop*1e3:.0f} ms")
-    assert camera_stop < 0.2 and pose2d_stop < 0.2, (camera_stop, pose2d_stop, [e[-1500:] for e in errs[1:]])
+    assert camera_stop < 0.2 and pose2d_stop < 0.2, (camera_stop, pose2d_stop, errs[1:])
     assert after and set(after) == {"STOP"}  # and it stays stopped

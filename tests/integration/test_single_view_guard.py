@@ -7,9 +7,6 @@ pose2d gives B a provisional id publishing OOD ``single_view``, the shield stops
 B the triangulated pose keeps that id (no second id, no gap on B's keys)."""
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import threading
 import time
 
@@ -18,18 +15,12 @@ import numpy as np
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Pose3D, ShieldStatus
-from tests.conftest import ROOT
+from tests.integration.procs import start, stop
 from tests.pose2d.rig import STANDING, rig, sim_truth
 
 STARTUP_S = 40.0
 A_AT = np.array([0.0, 3.0, 0.0])
 B_AT = np.array([0.9, 0.3, 0.0])  # 0.95 m from the robot base (world origin)
-
-
-def _start(module: str, endpoint: str, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", module, "--zenoh-connect", endpoint, *args], cwd=ROOT,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
 
 
 def test_one_view_person_stops_the_robot_then_keeps_its_id(router_endpoint, client_factory):
@@ -53,10 +44,10 @@ def test_one_view_person_stops_the_robot_then_keeps_its_id(router_endpoint, clie
             session.declare_subscriber(keys.shield_status("panda"), on_status)]
     pubs = {h: session.declare_publisher(keys.sim_truth(h)) for h in ("pa", "pb")}
     procs = [
-        _start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed"),
-        _start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
+        start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed"),
+        start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
                "--slu", ""),
-        _start("services.shield", router_endpoint),
+        start("services.shield", router_endpoint),
     ]
     try:
         seq, t_phase = 0, None
@@ -84,15 +75,8 @@ def test_one_view_person_stops_the_robot_then_keeps_its_id(router_endpoint, clie
             time.sleep(0.04)
         alive = [p.poll() is None for p in procs]
     finally:
-        for p in procs:
-            p.terminate()
-        errs = [p.communicate(timeout=15)[1] for p in procs]
-        for s in subs:
-            s.undeclare()
-        queryable.undeclare()
-        for p in pubs.values():
-            p.undeclare()
-    assert all(alive), [e[-2000:] for e in errs]
+        errs = stop(procs, *subs, queryable, *pubs.values())
+    assert all(alive), errs
     assert phase[0] == "done", f"the pipeline did not let the robot run with A alone: {status[-3:]}"
     with lock:
         got, st = list(poses), list(status)

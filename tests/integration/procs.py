@@ -1,0 +1,26 @@
+"""Service processes of the integration tests: start one on the test's router, stop them all."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+from tests.conftest import ROOT
+
+
+def start(module: str, endpoint: str, *args: str) -> subprocess.Popen:
+    """``python -m <module>`` connected to ``endpoint``; stderr (its log) kept for the failure message."""
+    return subprocess.Popen([sys.executable, "-m", module, "--zenoh-connect", endpoint, *args], cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def stop(procs: list[subprocess.Popen], *declared: object) -> list[str]:
+    """Terminate the processes (their logs' tails are returned) and undeclare the test's Zenoh entities."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    errs = [p.communicate(timeout=15)[1][-2000:] for p in procs]
+    for d in declared:
+        d.undeclare()  # type: ignore[attr-defined]
+    return errs
