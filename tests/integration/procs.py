@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+from shared import keys
+from shared.codec import encode
 from tests.conftest import ROOT
 
 
@@ -24,3 +26,8 @@ def stop(procs: list[subprocess.Popen], *declared: object) -> list[str]:
     for d in declared:
         d.undeclare()  # type: ignore[attr-defined]
     return errs
+
+
+def serve_calibration(session, calib):  # type: ignore[no-untyped-def]
+    """The camera service's calibration queryable, answered by the test."""
+    return session.declare_queryable(keys.CALIBRATION, lambda q: q.reply(keys.CALIBRATION, encode(calib)))

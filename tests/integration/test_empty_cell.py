@@ -11,7 +11,7 @@ import numpy as np
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Roster, ShieldCommand, ShieldStatus
-from tests.integration.procs import start, stop
+from tests.integration.procs import serve_calibration, start, stop
 from tests.pose2d.rig import STANDING, rig, sim_truth
 
 STARTUP_S = 40.0
@@ -21,7 +21,7 @@ NEAR = np.array([0.5, 0.3, 0.0])  # 0.58 m from the robot base (world origin)
 def test_empty_cell_runs_person_stops_gone_runs_again(router_endpoint, client_factory):
     calib = rig(distance=4.0, baseline=2.0)
     session = client_factory()
-    queryable = session.declare_queryable(keys.CALIBRATION, lambda q: q.reply(keys.CALIBRATION, encode(calib)))
+    queryable = serve_calibration(session, calib)
     lock = threading.Lock()
     status: list[tuple[str, float, ShieldStatus]] = []
     rosters: list[tuple[str, Roster]] = []
@@ -94,7 +94,7 @@ def test_empty_cell_stops_within_200_ms_when_cameras_or_pose2d_go_silent(router_
     claim is per capture, so silence upstream is no claim."""
     calib = rig(distance=4.0, baseline=2.0)
     session = client_factory()
-    queryable = session.declare_queryable(keys.CALIBRATION, lambda q: q.reply(keys.CALIBRATION, encode(calib)))
+    queryable = serve_calibration(session, calib)
     lock = threading.Lock()
     cmds: list[tuple[float, ShieldCommand]] = []
 

@@ -15,7 +15,7 @@ import numpy as np
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Pose3D, ShieldStatus
-from tests.integration.procs import start, stop
+from tests.integration.procs import serve_calibration, start, stop
 from tests.pose2d.rig import STANDING, rig, sim_truth
 
 STARTUP_S = 40.0
@@ -26,7 +26,7 @@ B_AT = np.array([0.9, 0.3, 0.0])  # 0.95 m from the robot base (world origin)
 def test_one_view_person_stops_the_robot_then_keeps_its_id(router_endpoint, client_factory):
     calib = rig(distance=4.0, baseline=2.0)
     session = client_factory()
-    queryable = session.declare_queryable(keys.CALIBRATION, lambda q: q.reply(keys.CALIBRATION, encode(calib)))
+    queryable = serve_calibration(session, calib)
     lock = threading.Lock()
     poses: list[Pose3D] = []
     status: list[tuple[str, ShieldStatus]] = []
