@@ -9,7 +9,7 @@ import pytest
 
 from shared.codec import _to_wire, decode, decode_array, encode, encode_array
 from shared.errors import WireError
-from shared.messages import MotionPrediction, Occupancy, Pose3D, ShieldCommand
+from shared.messages import MotionPrediction, Occupancy, Pose3D, Roster, ShieldCommand
 from shared.body import PART_JOINTS, PART_NAMES
 
 
@@ -140,3 +140,15 @@ def test_no_float_field_takes_nan_or_infinity():
             decode(cls, payload)
         assert e.value.reason == "nonfinite", (cls.__name__, e.value)
     assert decode(ShieldCommand, encode(cmd)).valid_until == cmd.valid_until
+
+
+def test_roster_round_trip_and_checks():
+    r = Roster(seq=3, stamp=time.time(), humans=["h0", "h1.a"], unaccounted=2, source="yolo")
+    assert decode(Roster, encode(r)) == r
+    raw = msgpack.unpackb(encode(r), raw=False)
+    for bad, reason in ((dict(humans=["h0", "h0"]), "schema"), (dict(humans=["a/b"]), "schema"),
+                        (dict(humans=["*"]), "schema"), (dict(unaccounted=-1), "schema"),
+                        (dict(humans="h0"), "schema")):
+        with pytest.raises(WireError) as err:
+            decode(Roster, msgpack.packb({**raw, **bad}))
+        assert err.value.reason == reason, bad
