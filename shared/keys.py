@@ -54,9 +54,14 @@ def alive(service: str, instance: str) -> str:
     return f"{ROOT}/alive/{_chunk(service, 'service')}/{_chunk(instance, 'instance')}"
 
 
-# Who is in the cell at a capture stamp (Roster): pose2d's, and motion's relay of it for the shield.
-POSE_ROSTER = f"{ROOT}/roster/pose3d"
+# Who is in the cell at a capture stamp (Roster): each pose2d instance's, and motion's relay for the shield.
+ALL_POSE_ROSTERS = f"{ROOT}/roster/pose3d/*"
 OCCUPANCY_ROSTER = f"{ROOT}/roster/occupancy"
+
+
+def pose_roster(instance: str) -> str:
+    """The roster of one pose2d instance (its liveliness instance name): several instances, several keys."""
+    return f"{ROOT}/roster/pose3d/{_chunk(instance, 'instance')}"
 
 ALL_FRAMES = f"{ROOT}/camera/*/frame"
 ALL_SIM_TRUTH = f"{ROOT}/sim/*/truth"

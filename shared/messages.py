@@ -237,10 +237,10 @@ class Roster(Stamped):
     """Everyone the cameras account for at capture ``stamp``: the ids published for that capture.
 
     Why: without it an empty cell and a silent pipeline look the same (no occupancy at all), so a shield
-    could only stop. pose2d sends one per processed stereo tick (``hrc/roster/pose3d``); motion relays it
-    with the ids it still holds sets for (``hrc/roster/occupancy``). ``unaccounted`` counts detections of
-    that capture that reached no published id (a failed triangulation, a detection too weak to place): a
-    cell is known to be clear only when ``humans`` is empty and ``unaccounted`` is 0."""
+    could only stop. pose2d sends one per processed stereo tick (``hrc/roster/pose3d/<instance>``); motion
+    relays it with the ids it still holds sets for (``hrc/roster/occupancy``). ``unaccounted`` counts
+    detections of that capture that reached no published id (a failed triangulation, a detection too weak
+    to place): a cell is known to be clear only when ``humans`` is empty and ``unaccounted`` is 0."""
 
     humans: list[str]
     unaccounted: int = Field(ge=0)

@@ -7,8 +7,8 @@ Rejected input (malformed, wrong shape, NaN, stale, out of order) is counted by 
 simply missing here. Tick stamps: the capture stamp of the pose; a watchdog tick takes the nominal
 capture time last + 1/rate; a pose that arrives after the watchdog already used its slot does not
 step Algorithm 1 again (M would shift twice in one period), it only refreshes the ISO anchor.
-pose2d's roster of each tick (``hrc/roster/pose3d``) is relayed on ``hrc/roster/occupancy`` with the ids
-this service still holds sets for, so a shield can tell an empty cell from a silent pipeline.
+pose2d's roster of each tick (``hrc/roster/pose3d/<instance>``) is relayed on ``hrc/roster/occupancy`` with
+the ids this service still holds sets for, so a shield can tell an empty cell from a silent pipeline.
 """
 from __future__ import annotations
 
@@ -40,6 +40,7 @@ from shared.zenoh_session import safety_publisher
 
 WILDCARD = "*"
 ROSTER_POLL_S = 0.01  # longest idle wait: a roster is relayed within this (no pose wakes the loop in an empty cell)
+ROSTER_PRODUCERS_WINDOW_S = 1.0  # two pose2d instances with rosters this close together are both running
 MAX_CATCH_UP_TICKS = 50  # watchdog ticks run back-to-back at most (a stalled process skips the rest)
 
 
@@ -166,10 +167,12 @@ class MotionService:
         self.inbox: Inbox[Pose3D] = Inbox(ctx.session, keys.ALL_POSE3D, Pose3D, ctx.counters,
                                           max_age_s=s.max_pose_age_s, queue=s.queue, name="pose3d",
                                           logger=ctx.log)
-        self.rosters: Inbox[Roster] = Inbox(ctx.session, keys.POSE_ROSTER, Roster, ctx.counters,
+        self.rosters: Inbox[Roster] = Inbox(ctx.session, keys.ALL_POSE_ROSTERS, Roster, ctx.counters,
                                             max_age_s=s.max_pose_age_s, queue=s.queue, name="roster", logger=ctx.log)
         self.pub_roster = safety_publisher(ctx.session, keys.OCCUPANCY_ROSTER)
         self.roster_seq = 0
+        self.roster_producers: dict[str, float] = {}  # pose2d instance -> monotonic time of its last roster
+        self._several_logged = -math.inf
         now = time.monotonic()
         for h in s.humans:
             if h != WILDCARD:
@@ -204,7 +207,7 @@ class MotionService:
                 self.watchdog(time.monotonic())
                 roster = self.rosters.get(0.0)
                 while roster is not None:  # after the poses of its tick, so their tracks exist
-                    self.relay_roster(roster.msg)
+                    self.on_roster(roster)
                     roster = self.rosters.get(0.0)
                 if time.monotonic() >= next_stats:
                     self.log_stats()
@@ -214,6 +217,23 @@ class MotionService:
             self.inbox.undeclare()
             self.rosters.undeclare()
             self.pub_roster.undeclare()
+
+    def on_roster(self, rec: Received[Roster]) -> None:
+        """Relay a pose2d roster, unless several pose2d instances publish rosters: each covers only the people
+        it tracks, so one instance's roster would delete the other's people here and tell the shield the cell
+        is empty while they stand in it. Then nothing is relayed (the shield stops on an empty cell, as
+        without rosters) until one instance has been alone for :data:`ROSTER_PRODUCERS_WINDOW_S`."""
+        producer = keys.chunk(rec.key, 3)
+        self.roster_producers[producer] = rec.t_rx_mono
+        active = sorted(p for p, t in self.roster_producers.items() if rec.t_rx_mono - t <= ROSTER_PRODUCERS_WINDOW_S)
+        if len(active) > 1:
+            self.counters.inc("roster.several_producers")
+            if rec.t_rx_mono - self._several_logged >= 10.0:
+                self._several_logged = rec.t_rx_mono
+                self.log.error("rosters from several pose2d instances %s: none is relayed (each covers only its own "
+                               "people), so the shield cannot run the robot in an empty cell", active)
+            return
+        self.relay_roster(rec.msg)
 
     def relay_roster(self, msg: Roster) -> None:
         """pose2d's roster for the shield: its ids plus every person this service still holds sets for,

@@ -115,14 +115,14 @@ class Pose2DNode:
     """Per-tick work, independent of where inputs come from (so tests and replays can drive it)."""
 
     def __init__(self, session: zenoh.Session, settings: Pose2DSettings, calib: Calibration,
-                 counters: Counters, log: logging.Logger) -> None:
+                 counters: Counters, log: logging.Logger, instance: str = "pose2d") -> None:
         self.session, self.s, self.counters, self.log = session, settings, counters, log
         self.detector = make_detector(settings, calib, log)
         self.multi = MultiPersonEstimator(calib, settings, counters, log) if settings.multi_person else None
         self.estimator = self.multi.stereo if self.multi else StereoPoseEstimator(calib, settings, counters, log)
         self.estimator.model = initial_uncertainty(settings, self.detector.source, log)
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._pub_roster = safety_publisher(session, keys.POSE_ROSTER) if self.multi else None
+        self._pub_roster = safety_publisher(session, keys.pose_roster(instance)) if self.multi else None
         self._roster_seq = 0
         self._last_error_log = -1e9
         log.info("triangulating from cameras %s", list(self.estimator.cams))
@@ -205,7 +205,7 @@ def run(ctx: ServiceContext[Pose2DSettings]) -> None:
     calib = fetch_calibration(ctx.session, s, ctx.stop, ctx.counters, log)
     if calib is None:
         return
-    node = Pose2DNode(ctx.session, s, calib, ctx.counters, log)
+    node = Pose2DNode(ctx.session, s, calib, ctx.counters, log, ctx.instance)
     ctx.ready()
     if s.backend != "sim":
         from services.pose2d.image_loop import run_images  # image backends: frames paired by seq

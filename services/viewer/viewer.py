@@ -117,7 +117,7 @@ class Viewer:
 KEY_TYPES: list[tuple[str, type[WireModel]]] = [
     (keys.ALL_FRAMES, Frame), (keys.ALL_POSE3D, Pose3D), (keys.ALL_OCCUPANCY, Occupancy),
     ("hrc/shield/*/status", ShieldStatus), ("hrc/shield/*/command", ShieldCommand),
-    (keys.CALIBRATION, Calibration), (keys.POSE_ROSTER, Roster), (keys.OCCUPANCY_ROSTER, Roster),
+    (keys.CALIBRATION, Calibration), (keys.ALL_POSE_ROSTERS, Roster), (keys.OCCUPANCY_ROSTER, Roster),
 ]
 
 

@@ -121,7 +121,7 @@ def test_only_motion_puts_the_occupancy_roster_and_only_pose2d_the_pose_roster(a
     sub = s["observer"].declare_subscriber("hrc/roster/**", col)
     try:
         time.sleep(0.5)
-        occ, pose = keys.OCCUPANCY_ROSTER, keys.POSE_ROSTER
+        occ, pose = keys.OCCUPANCY_ROSTER, keys.pose_roster("p1")
         _put_rounds([
             (s["motion"], occ, b"motion"), (s["pose2d"], occ, b"pose2d"), (s["camera"], occ, b"camera"),
             (s["viewer"], occ, b"viewer"), (s["pose2d"], pose, b"pose2d-pose"), (s["camera"], pose, b"camera-pose"),

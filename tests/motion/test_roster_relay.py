@@ -42,7 +42,7 @@ def test_relay_and_prompt_delete_of_a_person_pose2d_dropped(router_endpoint, cli
     subs = [sess.declare_subscriber(keys.ALL_OCCUPANCY, on_occ),
             sess.declare_subscriber(keys.OCCUPANCY_ROSTER, on_roster)]
     pubs = {h: sess.declare_publisher(keys.pose3d(h)) for h in ("a", "b")}
-    pub_roster = sess.declare_publisher(keys.POSE_ROSTER)
+    pub_roster = sess.declare_publisher(keys.pose_roster("p1"))
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.motion", "--zenoh-connect", router_endpoint,
          "--predictor", "constant_velocity", "--mode", "iso13855", "--slu", "", "--track-expire-s", "3.0"],
@@ -81,3 +81,53 @@ def test_relay_and_prompt_delete_of_a_person_pose2d_dropped(router_endpoint, cli
     assert before and all(r.humans == ["a", "b"] for r in before[5:])
     assert after and all(r.humans == ["a"] for r in after)
     assert "human b left: not in pose2d's roster" in out
+
+
+def test_rosters_of_two_pose2d_instances_are_not_relayed(router_endpoint, client_factory):
+    """Each instance's roster covers only its own people: relaying either would delete the other's people
+    and could tell the shield an occupied cell is empty. Once one instance is alone again, relaying resumes."""
+    sess = client_factory()
+    lock = threading.Lock()
+    relayed: list[tuple[float, Roster]] = []
+
+    def on_roster(sample):
+        with lock:
+            relayed.append((time.monotonic(), decode(Roster, sample.payload.to_bytes())))
+
+    sub = sess.declare_subscriber(keys.OCCUPANCY_ROSTER, on_roster)
+    pubs = {p: sess.declare_publisher(keys.pose_roster(p)) for p in ("p1", "p2")}
+    pose_pub = sess.declare_publisher(keys.pose3d("b"))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.motion", "--zenoh-connect", router_endpoint,
+         "--predictor", "constant_velocity", "--mode", "iso13855", "--slu", ""],
+        cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+    try:
+        seq, t_alone, deadline = 0, None, time.monotonic() + 30
+        while time.monotonic() < deadline:
+            now, stamp = time.monotonic(), time.time()
+            with lock:
+                started = bool(relayed)
+            if t_alone is None and started:  # the service relays p1 alone; now p2 (tracking b) joins for 2 s
+                t_both = now
+                t_alone = now + 2.0
+            pose_pub.put(encode(_pose("b", seq, stamp)))
+            pubs["p1"].put(encode(Roster(seq=seq, stamp=stamp, humans=[], unaccounted=0, source="test")))
+            if t_alone is not None and now < t_alone:
+                pubs["p2"].put(encode(Roster(seq=seq, stamp=stamp, humans=["b"], unaccounted=0, source="test")))
+            seq += 1
+            if t_alone is not None and now > t_alone + 2.0:
+                break
+            time.sleep(0.04)
+        with lock:
+            rel = list(relayed)
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=15)
+        sub.undeclare()
+    assert t_alone is not None, out[-3000:]
+    during = [r for t, r in rel if t_both + 0.1 < t < t_alone]
+    assert not during, [r.humans for r in during][:5]  # nothing relayed while both publish
+    resumed = [t for t, r in rel if t > t_alone]
+    assert resumed and t_alone + 0.9 < resumed[0] < t_alone + 1.5, (resumed[:1], t_alone)
+    assert "rosters from several pose2d instances ['p1', 'p2']" in out

@@ -42,7 +42,8 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
     lock = threading.Lock()
     rosters: list[Roster] = []
     poses: list[Pose3D] = []
-    subs = [session.declare_subscriber(keys.POSE_ROSTER, lambda s: rosters.append(decode(Roster, s.payload.to_bytes()))),
+    on_roster = lambda s: rosters.append(decode(Roster, s.payload.to_bytes()))  # noqa: E731
+    subs = [session.declare_subscriber(keys.ALL_POSE_ROSTERS, on_roster),
             session.declare_subscriber(keys.ALL_POSE3D, lambda s: poses.append(decode(Pose3D, s.payload.to_bytes())))]
     cams = [c.cam for c in calib.cameras]
     pubs = {c: session.declare_publisher(keys.camera_frame(c)) for c in cams}
