@@ -9,7 +9,7 @@ DURATION ?=
 export PYTHONPATH := $(CURDIR)
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: run test venv compose-check bench-motion bench-conformal bench-ood bench-pipeline bench-shield bench-latency bench-faults bench-pose2d venv-yolo clean
+.PHONY: run test venv compose-check bench-motion bench-conformal bench-ood bench-pipeline bench-shield bench-latency bench-faults bench-single-view bench-pose2d venv-yolo clean
 
 $(STAMP): requirements.txt requirements-dev.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -54,6 +54,9 @@ bench-latency: $(STAMP)
 
 bench-faults: $(STAMP)
 	$(PY) -m bench.bench_faults
+
+bench-single-view: $(STAMP)
+	$(PY) -m bench.bench_single_view
 
 # Optional YOLO26-pose extra in its own venv (CUDA torch 2.14.1, ~5.5 GB; ~4 min from local wheels).
 $(YOLO_STAMP): requirements-yolo.txt requirements-yolo-nodeps.txt

@@ -1,0 +1,252 @@
+"""Single-view guard (``make bench-single-view``): how close a person gets to the robot before the shield
+hears of them, and what the guard costs in stops, with the guard off, on everywhere, and on in a zone.
+
+Why: one camera cannot triangulate. A person who comes in where only one camera sees them is unknown to
+the shield until the second camera sees them too, unless pose2d's single-view guard publishes them as OOD
+``single_view`` (the shield stops for that). The guard's price is availability: it stops the robot for a
+person one view sees far from the robot, where a triangulated person would let it run. ``single_view_zone``
+limits it to rays that cross a box round the robot. This bench measures both sides on the simulated rig
+of ``make run`` (CameraSettings defaults: the same cameras, image size and placement).
+
+Offline and deterministic (simulated time, no Zenoh): a scripted person starts ``--start-m`` from the
+robot base at each of ``--azimuths`` azimuths, stands, and walks straight to ``--stop-m`` from the base;
+each 25 Hz tick goes through pose2d's own code (the SIMULATED detector with OOD events off, then
+association, triangulation and tracking: services/pose2d/multi_person.py). What the shield is told is
+what pose2d publishes: with one person in the cell, any published pose is that person.
+
+Per approach and guard setting (``off``; ``everywhere``; ``zone``: the box of half-width ``--near-m``
+round the base, 0-2.5 m high):
+- ``first_known_m``: the person's distance from the base (pelvis, on the floor) at the first published pose;
+- ``first_triangulated_m``: the same at the first valid (triangulated) pose;
+- ``unknown_near_s``: time within ``--near-m`` of the base with a camera seeing them and nothing published
+  (the shield decides without them: the safety gap);
+- ``guard_stop_far_s``: time beyond ``--near-m`` with a ``single_view`` pose published (the robot is
+  stopped for someone it need not stop for: the cost).
+Summary per setting: medians and worst over the approaches. Also a floor map of which camera sees a
+standing person where (bench/results/single_view_coverage.png).
+
+Run: ``python -m bench.bench_single_view`` (writes bench/results/single_view.json; about a minute).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from services.camera.config import CameraSettings
+from services.camera.rig import PinholeCamera, calibration, sim_rig
+from services.camera.simulation.scenario import HumanScript, Scenario, stand, walk
+from services.camera.simulation.scripted import ScriptedMotion
+from services.camera.simulation.truth import sim_truth
+from services.pose2d.config import Pose2DSettings
+from services.pose2d.detector import StereoInput
+from services.pose2d.multi_person import MultiPersonEstimator
+from services.pose2d.simulated_detector import SimulatedDetector
+from services.pose2d.single_view import MIN_RAY_JOINTS
+from shared.joints import JOINT_INDEX
+from shared.metrics import Counters
+
+RESULTS = Path(__file__).parent / "results"
+PERIOD_S = 0.04  # 25 Hz, as the camera service
+WALK_SPEED_MPS = 1.2
+STAND_S = 1.0
+ZONE_HEIGHT_M = 2.5
+HIPS = [JOINT_INDEX["l_hip"], JOINT_INDEX["r_hip"]]
+GUARDS = ("off", "everywhere", "zone")
+
+
+def rig() -> list[PinholeCamera]:
+    """The cameras of ``make run``'s simulated scene (CameraSettings defaults, robot base at the origin)."""
+    s = CameraSettings()
+    return sim_rig(list(s.cams), s.width, s.height, s.cam_distance_m, s.cam_height_m, s.cam_separation_deg,
+                   s.focal_px, s.distortion)
+
+
+def pose2d_settings(guard: str, near_m: float) -> Pose2DSettings:
+    zone = f"{-near_m} {-near_m} 0 {near_m} {near_m} {ZONE_HEIGHT_M}" if guard == "zone" else ""
+    return Pose2DSettings(ood_rate=0.0, single_view_guard=guard != "off", single_view_zone=zone)
+
+
+def approach(azimuth_deg: float, start_m: float, stop_m: float, seed: int) -> ScriptedMotion:
+    script = HumanScript(start_distance=start_m, azimuth_deg=azimuth_deg,
+                         phases=(stand(STAND_S), walk(stop_m, WALK_SPEED_MPS), stand(STAND_S)))
+    sc = Scenario("single_view_approach", (script,), azimuth_jitter_deg=0.0, distance_jitter_m=0.0)
+    return ScriptedMotion(sc, 0, seed)
+
+
+def floor_distance(joints: np.ndarray) -> float:
+    return float(np.linalg.norm(joints[HIPS, :2].mean(axis=0)))
+
+
+def views_seeing(joints: np.ndarray, cameras: list[PinholeCamera]) -> int:
+    """Cameras that see enough of the person to place a viewing ray (MIN_RAY_JOINTS joints in the image)."""
+    return sum(int(c.project(joints)[2].sum() >= MIN_RAY_JOINTS) for c in cameras)
+
+
+def run_approach(motion: ScriptedMotion, cameras: list[PinholeCamera], settings: Pose2DSettings, duration_s: float,
+                 near_m: float) -> dict[str, Any]:
+    calib = calibration(cameras, stamp=0.0)
+    est = MultiPersonEstimator(calib, settings, Counters(), logging.getLogger("bench.pose2d"))
+    det = SimulatedDetector(settings, calib, logging.getLogger("bench.pose2d"))
+    t0 = time.time() - 3600.0  # simulated time on the epoch scale the messages validate (an hour ago)
+    first_known = first_tri = None
+    unknown_near = stop_far = 0
+    for k in range(int(round(duration_s / PERIOD_S))):
+        t = k * PERIOD_S
+        joints = motion.pose_at(t)
+        truth = sim_truth("h0", "single_view_approach", joints, cameras, k, t0 + t)
+        tick = StereoInput(t0 + t, k, tuple(c.cam for c in cameras), truths=(truth,))
+        poses = est.estimate(tick, det.detect(tick), "simulated")
+        d = floor_distance(joints)
+        if poses and first_known is None:
+            first_known = d
+        if any(not p.ood for p in poses) and first_tri is None:
+            first_tri = d
+        if d <= near_m and not poses and views_seeing(joints, cameras) > 0:
+            unknown_near += 1
+        if d > near_m and any(p.ood_reason == "single_view" for p in poses):
+            stop_far += 1
+    return {"first_known_m": None if first_known is None else round(first_known, 3),
+            "first_triangulated_m": None if first_tri is None else round(first_tri, 3),
+            "unknown_near_s": round(unknown_near * PERIOD_S, 3), "guard_stop_far_s": round(stop_far * PERIOD_S, 3)}
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    known = [r["first_known_m"] for r in rows if r["first_known_m"] is not None]
+    tri = [r["first_triangulated_m"] for r in rows if r["first_triangulated_m"] is not None]
+    unk = [r["unknown_near_s"] for r in rows]
+    far = [r["guard_stop_far_s"] for r in rows]
+    return {
+        "approaches": len(rows),
+        "never_known": len(rows) - len(known),
+        "first_known_m_median": round(statistics.median(known), 3) if known else None,
+        "first_known_m_min": round(min(known), 3) if known else None,
+        "first_triangulated_m_median": round(statistics.median(tri), 3) if tri else None,
+        "approaches_unknown_near": sum(u > 0 for u in unk),
+        "unknown_near_s_median": round(statistics.median(unk), 3),
+        "unknown_near_s_max": round(max(unk), 3),
+        "guard_stop_far_s_median": round(statistics.median(far), 3),
+        "guard_stop_far_s_total": round(sum(far), 3),
+    }
+
+
+def coverage_map(cameras: list[PinholeCamera], pose: np.ndarray, extent_m: float, step_m: float) -> np.ndarray:
+    """Views [ny, nx] that see a standing person (``pose`` moved so its pelvis is on each floor cell)."""
+    xs = np.arange(-extent_m, extent_m + 1e-9, step_m)
+    pelvis = np.r_[pose[HIPS, :2].mean(axis=0), 0.0]
+    grid = np.zeros((len(xs), len(xs)), dtype=int)
+    for iy, y in enumerate(xs):
+        for ix, x in enumerate(xs):
+            grid[iy, ix] = views_seeing(pose - pelvis + np.array([x, y, 0.0]), cameras)
+    return grid
+
+
+def plot_coverage(grid: np.ndarray, cameras: list[PinholeCamera], extent_m: float, near_m: float,
+                  azimuths: list[float], rows: dict[str, list[dict[str, Any]]], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    fig, ax = plt.subplots(figsize=(7, 6.5))
+    ax.imshow(grid, origin="lower", extent=(-extent_m, extent_m, -extent_m, extent_m),
+              cmap=ListedColormap(["#f2f2f2", "#f4c27a", "#8fc98f"]), vmin=0, vmax=2)
+    ax.add_patch(plt.Rectangle((-near_m, -near_m), 2 * near_m, 2 * near_m, fill=False, ls="--", color="k",
+                               label=f"guard zone (±{near_m} m)"))
+    ax.plot(0, 0, "ks", ms=8, label="robot base")
+    for c in cameras:
+        o = -c.R.T @ c.t
+        ax.plot(o[0], o[1], "b^", ms=9)
+        ax.annotate(c.cam, o[:2], textcoords="offset points", xytext=(6, 6), color="b")
+    for az, off, zone in zip(azimuths, rows["off"], rows["zone"]):
+        u = np.array([math.cos(math.radians(az)), math.sin(math.radians(az))])
+        for r, mk, col in ((off, "x", "r"), (zone, "o", "k")):
+            if r["first_known_m"] is not None:
+                ax.plot(*(u * r["first_known_m"]), mk, color=col, ms=6, mfc="none")
+    ax.plot([], [], "rx", label="first known, guard off")
+    ax.plot([], [], "ko", mfc="none", label="first known, guard zone")
+    ax.set_xlabel("x (m, robot base frame)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Views seeing a standing person: grey none, orange one, green both")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--azimuths", type=int, default=24, help="approach directions, evenly spaced round the base")
+    ap.add_argument("--start-m", type=float, default=5.0, help="where each approach starts (m from the base)")
+    ap.add_argument("--stop-m", type=float, default=0.6, help="where it ends (m from the base)")
+    ap.add_argument("--near-m", type=float, default=2.0,
+                    help="within this distance the shield must know the person (the guard zone's half-width)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=RESULTS / "single_view.json")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("bench.pose2d").setLevel(logging.ERROR)  # per-track logs of hundreds of runs
+
+    cameras = rig()
+    azimuths = [360.0 * i / args.azimuths for i in range(args.azimuths)]
+    duration = 2 * STAND_S + (args.start_m - args.stop_m) / WALK_SPEED_MPS
+    rows: dict[str, list[dict[str, Any]]] = {g: [] for g in GUARDS}
+    t_start = time.perf_counter()
+    with tqdm(total=len(GUARDS) * len(azimuths), desc="approaches", unit="run") as bar:
+        for guard in GUARDS:
+            settings = pose2d_settings(guard, args.near_m)
+            for az in azimuths:
+                motion = approach(az, args.start_m, args.stop_m, args.seed)
+                rows[guard].append({"azimuth_deg": az, **run_approach(motion, cameras, settings, duration,
+                                                                     args.near_m)})
+                bar.update()
+    summary = {g: summarise(rows[g]) for g in GUARDS}
+
+    grid = coverage_map(cameras, approach(0.0, 3.0, 3.0, args.seed).pose_at(0.0), extent_m=5.0, step_m=0.1)
+    cells = grid.size
+    coverage = {"both_pct": round(100 * float((grid == 2).sum()) / cells, 1),
+                "one_pct": round(100 * float((grid == 1).sum()) / cells, 1),
+                "none_pct": round(100 * float((grid == 0).sum()) / cells, 1), "extent_m": 5.0, "step_m": 0.1}
+    png = args.out.with_name(args.out.stem + "_coverage.png")
+    plot_coverage(grid, cameras, 5.0, args.near_m, azimuths, rows, png)
+
+    print(f"\nSingle-view guard, {len(azimuths)} approaches from {args.start_m} m to {args.stop_m} m at "
+          f"{WALK_SPEED_MPS} m/s (simulated rig of make run; near = {args.near_m} m)")
+    print(f"{'guard':<11} {'first known m (med/min)':>24} {'never':>6} {'unknown near: runs / max s':>27} "
+          f"{'stops beyond near: med / total s':>33}")
+    for g in GUARDS:
+        s = summary[g]
+        print(f"{g:<11} {s['first_known_m_median']!s:>11} / {s['first_known_m_min']!s:<10} {s['never_known']:>6} "
+              f"{s['approaches_unknown_near']:>17} / {s['unknown_near_s_max']:<7} "
+              f"{s['guard_stop_far_s_median']:>21} / {s['guard_stop_far_s_total']}")
+    print(f"first triangulated (every setting): median {summary['off']['first_triangulated_m_median']} m")
+    print(f"floor within ±5 m seen by both cameras {coverage['both_pct']} %, one {coverage['one_pct']} %, "
+          f"none {coverage['none_pct']} % (map: {png})")
+
+    result = {
+        "setup": {"azimuths": len(azimuths), "start_m": args.start_m, "stop_m": args.stop_m, "near_m": args.near_m,
+                  "walk_speed_mps": WALK_SPEED_MPS, "period_s": PERIOD_S, "seed": args.seed,
+                  "zone": pose2d_settings("zone", args.near_m).single_view_zone,
+                  "detector": "simulated (OOD events off)", "wall_s": round(time.perf_counter() - t_start, 1),
+                  "platform": platform.platform()},
+        **summary,
+        "coverage": coverage,
+        "per_approach": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
