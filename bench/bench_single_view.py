@@ -22,10 +22,11 @@ round the base, 0-2.5 m high):
   (the shield decides without them: the safety gap);
 - ``guard_stop_far_s``: time beyond ``--near-m`` with a ``single_view`` pose published (the robot is
   stopped for someone it need not stop for: the cost).
-Summary per setting: medians and worst over the approaches. Also a floor map of which camera sees a
-standing person where (bench/results/single_view_coverage.png).
+Summary per setting: medians and worst over the approaches. Also the floor map of which camera sees a
+standing person where (tools/coverage.py), with where each approach's person was first published
+(bench/results/single_view_coverage.png).
 
-Run: ``python -m bench.bench_single_view`` (writes bench/results/single_view.json; about a minute).
+Run: ``python -m bench.bench_single_view`` (writes bench/results/single_view.json; about 30 s).
 """
 from __future__ import annotations
 
@@ -42,8 +43,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from services.camera.config import CameraSettings
-from services.camera.rig import PinholeCamera, calibration, sim_rig
+from services.camera.rig import PinholeCamera, calibration
 from services.camera.simulation.scenario import HumanScript, Scenario, stand, walk
 from services.camera.simulation.scripted import ScriptedMotion
 from services.camera.simulation.truth import sim_truth
@@ -51,24 +51,17 @@ from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import StereoInput
 from services.pose2d.multi_person import MultiPersonEstimator
 from services.pose2d.simulated_detector import SimulatedDetector
-from services.pose2d.single_view import MIN_RAY_JOINTS
-from shared.joints import JOINT_INDEX
+from shared.base_pose import WORLD_ORIGIN
 from shared.metrics import Counters
+from tools.coverage import HIPS, coverage_grid, plot, sim_cameras, views_seeing
 
 RESULTS = Path(__file__).parent / "results"
 PERIOD_S = 0.04  # 25 Hz, as the camera service
 WALK_SPEED_MPS = 1.2
 STAND_S = 1.0
 ZONE_HEIGHT_M = 2.5
-HIPS = [JOINT_INDEX["l_hip"], JOINT_INDEX["r_hip"]]
 GUARDS = ("off", "everywhere", "zone")
-
-
-def rig() -> list[PinholeCamera]:
-    """The cameras of ``make run``'s simulated scene (CameraSettings defaults, robot base at the origin)."""
-    s = CameraSettings()
-    return sim_rig(list(s.cams), s.width, s.height, s.cam_distance_m, s.cam_height_m, s.cam_separation_deg,
-                   s.focal_px, s.distortion)
+COVER_EXTENT_M = 5.0
 
 
 def pose2d_settings(guard: str, near_m: float) -> Pose2DSettings:
@@ -85,11 +78,6 @@ def approach(azimuth_deg: float, start_m: float, stop_m: float, seed: int) -> Sc
 
 def floor_distance(joints: np.ndarray) -> float:
     return float(np.linalg.norm(joints[HIPS, :2].mean(axis=0)))
-
-
-def views_seeing(joints: np.ndarray, cameras: list[PinholeCamera]) -> int:
-    """Cameras that see enough of the person to place a viewing ray (MIN_RAY_JOINTS joints in the image)."""
-    return sum(int(c.project(joints)[2].sum() >= MIN_RAY_JOINTS) for c in cameras)
 
 
 def run_approach(motion: ScriptedMotion, cameras: list[PinholeCamera], settings: Pose2DSettings, duration_s: float,
@@ -111,7 +99,7 @@ def run_approach(motion: ScriptedMotion, cameras: list[PinholeCamera], settings:
             first_known = d
         if any(not p.ood for p in poses) and first_tri is None:
             first_tri = d
-        if d <= near_m and not poses and views_seeing(joints, cameras) > 0:
+        if d <= near_m and not poses and views_seeing(joints[None], cameras)[0] > 0:
             unknown_near += 1
         if d > near_m and any(p.ood_reason == "single_view" for p in poses):
             stop_far += 1
@@ -139,48 +127,11 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def coverage_map(cameras: list[PinholeCamera], pose: np.ndarray, extent_m: float, step_m: float) -> np.ndarray:
-    """Views [ny, nx] that see a standing person (``pose`` moved so its pelvis is on each floor cell)."""
-    xs = np.arange(-extent_m, extent_m + 1e-9, step_m)
-    pelvis = np.r_[pose[HIPS, :2].mean(axis=0), 0.0]
-    grid = np.zeros((len(xs), len(xs)), dtype=int)
-    for iy, y in enumerate(xs):
-        for ix, x in enumerate(xs):
-            grid[iy, ix] = views_seeing(pose - pelvis + np.array([x, y, 0.0]), cameras)
-    return grid
-
-
-def plot_coverage(grid: np.ndarray, cameras: list[PinholeCamera], extent_m: float, near_m: float,
-                  azimuths: list[float], rows: dict[str, list[dict[str, Any]]], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import ListedColormap
-
-    fig, ax = plt.subplots(figsize=(7, 6.5))
-    ax.imshow(grid, origin="lower", extent=(-extent_m, extent_m, -extent_m, extent_m),
-              cmap=ListedColormap(["#f2f2f2", "#f4c27a", "#8fc98f"]), vmin=0, vmax=2)
-    ax.add_patch(plt.Rectangle((-near_m, -near_m), 2 * near_m, 2 * near_m, fill=False, ls="--", color="k",
-                               label=f"guard zone (±{near_m} m)"))
-    ax.plot(0, 0, "ks", ms=8, label="robot base")
-    for c in cameras:
-        o = -c.R.T @ c.t
-        ax.plot(o[0], o[1], "b^", ms=9)
-        ax.annotate(c.cam, o[:2], textcoords="offset points", xytext=(6, 6), color="b")
-    for az, off, zone in zip(azimuths, rows["off"], rows["zone"]):
-        u = np.array([math.cos(math.radians(az)), math.sin(math.radians(az))])
-        for r, mk, col in ((off, "x", "r"), (zone, "o", "k")):
-            if r["first_known_m"] is not None:
-                ax.plot(*(u * r["first_known_m"]), mk, color=col, ms=6, mfc="none")
-    ax.plot([], [], "rx", label="first known, guard off")
-    ax.plot([], [], "ko", mfc="none", label="first known, guard zone")
-    ax.set_xlabel("x (m, robot base frame)")
-    ax.set_ylabel("y (m)")
-    ax.set_title("Views seeing a standing person: grey none, orange one, green both")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def first_known_points(azimuths: list[float], rows: list[dict[str, Any]]) -> np.ndarray:
+    """Where (x, y, base frame) each approach's person was first published: [N, 2]."""
+    pts = [r["first_known_m"] * np.array([math.cos(math.radians(az)), math.sin(math.radians(az))])
+           for az, r in zip(azimuths, rows, strict=True) if r["first_known_m"] is not None]
+    return np.array(pts).reshape(-1, 2)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("bench.pose2d").setLevel(logging.ERROR)  # per-track logs of hundreds of runs
 
-    cameras = rig()
+    cameras = sim_cameras()
     azimuths = [360.0 * i / args.azimuths for i in range(args.azimuths)]
     duration = 2 * STAND_S + (args.start_m - args.stop_m) / WALK_SPEED_MPS
     rows: dict[str, list[dict[str, Any]]] = {g: [] for g in GUARDS}
@@ -211,13 +162,17 @@ def main(argv: list[str] | None = None) -> int:
                 bar.update()
     summary = {g: summarise(rows[g]) for g in GUARDS}
 
-    grid = coverage_map(cameras, approach(0.0, 3.0, 3.0, args.seed).pose_at(0.0), extent_m=5.0, step_m=0.1)
-    cells = grid.size
-    coverage = {"both_pct": round(100 * float((grid == 2).sum()) / cells, 1),
-                "one_pct": round(100 * float((grid == 1).sum()) / cells, 1),
-                "none_pct": round(100 * float((grid == 0).sum()) / cells, 1), "extent_m": 5.0, "step_m": 0.1}
+    grid, dist = coverage_grid(cameras, WORLD_ORIGIN, extent_m=COVER_EXTENT_M, step_m=0.1)
+    coverage = {"both_pct": round(100 * float((grid == 2).sum()) / grid.size, 1),
+                "one_pct": round(100 * float((grid == 1).sum()) / grid.size, 1),
+                "none_pct": round(100 * float((grid == 0).sum()) / grid.size, 1),
+                "extent_m": COVER_EXTENT_M, "step_m": 0.1,
+                "two_view_radius_m": round(float(dist[grid < 2].min()), 2)}
     png = args.out.with_name(args.out.stem + "_coverage.png")
-    plot_coverage(grid, cameras, 5.0, args.near_m, azimuths, rows, png)
+    plot(grid, COVER_EXTENT_M, cameras, WORLD_ORIGIN, args.near_m, png,
+         "Views seeing a standing person: grey none, orange one, green both", marks=[
+             (first_known_points(azimuths, rows["off"]), "x", "r", "first known, guard off"),
+             (first_known_points(azimuths, rows["zone"]), "o", "k", "first known, guard zone")])
 
     print(f"\nSingle-view guard, {len(azimuths)} approaches from {args.start_m} m to {args.stop_m} m at "
           f"{WALK_SPEED_MPS} m/s (simulated rig of make run; near = {args.near_m} m)")
@@ -229,8 +184,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{s['approaches_unknown_near']:>17} / {s['unknown_near_s_max']:<7} "
               f"{s['guard_stop_far_s_median']:>21} / {s['guard_stop_far_s_total']}")
     print(f"first triangulated (every setting): median {summary['off']['first_triangulated_m_median']} m")
-    print(f"floor within ±5 m seen by both cameras {coverage['both_pct']} %, one {coverage['one_pct']} %, "
-          f"none {coverage['none_pct']} % (map: {png})")
+    print(f"floor within ±{COVER_EXTENT_M} m seen by both cameras {coverage['both_pct']} %, one "
+          f"{coverage['one_pct']} %, none {coverage['none_pct']} %; both views reach "
+          f"{coverage['two_view_radius_m']} m from the base (map: {png})")
 
     result = {
         "setup": {"azimuths": len(azimuths), "start_m": args.start_m, "stop_m": args.stop_m, "near_m": args.near_m,

@@ -4,13 +4,14 @@ from __future__ import annotations
 import json
 
 from bench import bench_single_view as bench
+from tools.coverage import sim_cameras
 
 BEHIND_ROBOT_DEG = 180.0  # from -x: the two-view area starts about 1 m from the base there (coverage map)
 
 
 def approach_behind(guard: str) -> dict:
     motion = bench.approach(BEHIND_ROBOT_DEG, start_m=3.0, stop_m=0.6, seed=0)
-    return bench.run_approach(motion, bench.rig(), bench.pose2d_settings(guard, 2.0), duration_s=3.5, near_m=2.0)
+    return bench.run_approach(motion, sim_cameras(), bench.pose2d_settings(guard, 2.0), duration_s=3.5, near_m=2.0)
 
 
 def test_without_the_guard_a_person_one_camera_sees_comes_within_near_unknown():
