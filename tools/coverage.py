@@ -23,6 +23,7 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -89,7 +90,7 @@ def summary(grid: np.ndarray, dist: np.ndarray, radius_m: float) -> dict[str, fl
 
 
 def plot(grid: np.ndarray, extent_m: float, cameras: list[PinholeCamera], base: BasePose, radius_m: float,
-         path: Path, title: str, marks: list[tuple[np.ndarray, str, str, str]] = ()) -> None:
+         path: Path, title: str, marks: Sequence[tuple[np.ndarray, str, str, str]] = ()) -> None:
     """The map in the robot base frame; ``marks``: (points [N, 2], marker, colour, label) drawn over it."""
     import matplotlib
     matplotlib.use("Agg")

@@ -8,7 +8,9 @@ simply missing here. Tick stamps: the capture stamp of the pose; a watchdog tick
 capture time last + 1/rate; a pose that arrives after the watchdog already used its slot does not
 step Algorithm 1 again (M would shift twice in one period), it only refreshes the ISO anchor.
 pose2d's roster of each tick (``hrc/roster/pose3d/<instance>``) is relayed on ``hrc/roster/occupancy`` with
-the ids this service still holds sets for, so a shield can tell an empty cell from a silent pipeline.
+the ids this service still holds sets for, so a shield can tell an empty cell from a silent pipeline, and
+stops for a listed person without sets: a roster goes out after the poses that arrived before it, and a
+departed person's roster before their DELETE: neither transient then looks like a person without sets.
 """
 from __future__ import annotations
 
@@ -201,12 +203,13 @@ class MotionService:
                 now = time.monotonic()
                 wake = min([t.deadline for t in self.tracks.values()] + [now + ROSTER_POLL_S, next_stats])
                 rec = self.inbox.get(max(wake - now, 0.0))
-                while rec is not None:  # drain first: a queued pose must not lose its slot to the watchdog
+                if rec is not None:
                     self.on_pose(rec)
-                    rec = self.inbox.get(0.0)
+                self.drain_poses()  # first: a queued pose must not lose its slot to the watchdog
                 self.watchdog(time.monotonic())
                 roster = self.rosters.get(0.0)
-                while roster is not None:  # after the poses of its tick, so their tracks exist
+                while roster is not None:
+                    self.drain_poses()  # the poses of its tick arrived before it: their tracks exist when it goes out
                     self.on_roster(roster)
                     roster = self.rosters.get(0.0)
                 if time.monotonic() >= next_stats:
@@ -217,6 +220,12 @@ class MotionService:
             self.inbox.undeclare()
             self.rosters.undeclare()
             self.pub_roster.undeclare()
+
+    def drain_poses(self) -> None:
+        rec = self.inbox.get(0.0)
+        while rec is not None:
+            self.on_pose(rec)
+            rec = self.inbox.get(0.0)
 
     def on_roster(self, rec: Received[Roster]) -> None:
         """Relay a pose2d roster, unless several pose2d instances publish rosters: each covers only the people
@@ -242,17 +251,19 @@ class MotionService:
         cameras last saw them, or merged them into another id): their keys are deleted now, without
         waiting for this service's own ``track_expire_s`` (which remains for a pose2d gone silent)."""
         listed = set(msg.humans)
-        for human, track in list(self.tracks.items()):
-            if track.expires and human not in listed and msg.stamp > track.last_pose_stamp:
-                self._drop(human, track)
-                self.counters.inc("tracks.left")
-                self.log.info("human %s left: not in pose2d's roster of %.3f (last pose3d %.3f)", human, msg.stamp,
-                              track.last_pose_stamp)
-        humans = sorted(listed | set(self.tracks))
+        left = [h for h, t in self.tracks.items() if t.expires and h not in listed and msg.stamp > t.last_pose_stamp]
+        humans = sorted(listed | (set(self.tracks) - set(left)))
+        # The roster goes out before the deletes: a shield stops for a listed person without an occupancy.
         self.pub_roster.put(encode(Roster(seq=self.roster_seq, stamp=msg.stamp, humans=humans,
                                           unaccounted=msg.unaccounted, source=msg.source)))
         self.roster_seq += 1
         self.counters.inc("published.roster")
+        for human in left:
+            track = self.tracks[human]
+            self._drop(human, track)
+            self.counters.inc("tracks.left")
+            self.log.info("human %s left: not in pose2d's roster of %.3f (last pose3d %.3f)", human, msg.stamp,
+                          track.last_pose_stamp)
 
     def on_pose(self, rec: Received[Pose3D]) -> None:
         msg = rec.msg

@@ -9,7 +9,7 @@ clearance <= stop_distance -> STOP, <= slow_distance -> SLOW, else CONTINUE. OOD
 sound (ISO 13855 growth from the last valid pose) and are used, but never give CONTINUE. The cell's
 state is the worst over persons; a lost producer is STOP; no occupancy at all is STOP too, unless the
 producer's fresh roster says the cameras saw nobody (:func:`cell_empty`): then the robot may run at full
-speed."""
+speed. A person that fresh roster names without an occupancy here is STOP (:func:`unset_humans`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,8 +21,9 @@ from services.shield.failsafe import CycleResult, Failsafe, TrackedHuman
 from services.shield.inputs import RosterState, StreamState
 from services.shield.separation import HumanSet, min_separation
 from services.shield.workspace import RobotCapsules
+from shared.inbox import Received
 from shared.keys import INPUT_MISSING
-from shared.messages import ShieldState
+from shared.messages import Roster, ShieldState
 
 SEVERITY: dict[str, int] = {"CONTINUE": 0, "SLOW": 1, "STOP": 2}
 
@@ -89,20 +90,43 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
     return Trusted(s.human, h, max(age, 0.0), max(cfg.v_human, h.v_max), cap, occ.stamp, occ.mode)
 
 
-def cell_empty(roster: RosterState | None, now: float, now_mono: float, cfg: ShieldSettings) -> bool:
-    """Whether the newest roster says the cameras saw nobody: it names no one and no unaccounted
-    detection, passed the same trust checks as an occupancy (newest not rejected, not ahead of the clock,
-    arrived within ``watchdog_s``, capture at most ``max_data_age_s`` old). An empty cell is a claim the
-    perception makes at every capture; the lack of any occupancy alone is not (it is also what a silent
-    pipeline looks like)."""
+def trusted_roster(roster: RosterState | None, now: float, now_mono: float,
+                   cfg: ShieldSettings) -> Received[Roster] | None:
+    """The newest roster if it passes the same trust checks as an occupancy (newest not rejected, not
+    ahead of the clock, arrived within ``watchdog_s``, capture at most ``max_data_age_s`` old), else None."""
     if roster is None or roster.rec is None:
-        return False
-    rec, msg = roster.rec, roster.rec.msg
+        return None
+    rec = roster.rec
     if roster.last_reject_mono is not None and roster.last_reject_mono >= rec.t_rx_mono:
-        return False
-    age = now - msg.stamp
-    return (not msg.humans and msg.unaccounted == 0 and -cfg.max_future_s <= age <= cfg.max_data_age_s
-            and now_mono - rec.t_rx_mono <= cfg.watchdog_s)
+        return None
+    age = now - rec.msg.stamp
+    if -cfg.max_future_s <= age <= cfg.max_data_age_s and now_mono - rec.t_rx_mono <= cfg.watchdog_s:
+        return rec
+    return None
+
+
+def cell_empty(roster: RosterState | None, now: float, now_mono: float, cfg: ShieldSettings) -> bool:
+    """Whether the newest trusted roster says the cameras saw nobody: it names no one and no unaccounted
+    detection. An empty cell is a claim the perception makes at every capture; the lack of any occupancy
+    alone is not (it is also what a silent pipeline looks like)."""
+    rec = trusted_roster(roster, now, now_mono, cfg)
+    return rec is not None and not rec.msg.humans and rec.msg.unaccounted == 0
+
+
+def unset_humans(roster: RosterState | None, streams: list[StreamState], now: float, now_mono: float,
+                 cfg: ShieldSettings) -> list[Verdict]:
+    """A STOP verdict for every person the trusted roster names who has no occupancy here (no key, or a
+    key that never carried a valid message): the perception reports them, so deciding on the others
+    alone would ignore someone in the cell (their sets were lost or rejected on the way). A person whose
+    key was deleted after the roster arrived has left since (the next roster omits them). Without a
+    trusted roster nothing is known about who is missing, and nothing is added."""
+    rec = trusted_roster(roster, now, now_mono, cfg)
+    if rec is None:
+        return []
+    have = {s.human for s in streams if s.rec is not None}
+    left = {s.human for s in streams if s.deleted_mono is not None and s.deleted_mono >= rec.t_rx_mono}
+    return [Verdict("STOP", "unset", f"{h} is in the roster of {rec.msg.stamp:.3f} but has no occupancy", h)
+            for h in rec.msg.humans if h not in have and h not in left]
 
 
 def _empty_verdict(roster: RosterState, now: float) -> Verdict:
@@ -135,6 +159,7 @@ def decide(streams: list[StreamState], now: float, now_mono: float, producer_ali
     """The cell's verdict (worst person; STOP without data or producer, CONTINUE for a cell the roster
     says is empty) and each person's verdict."""
     verdicts = [v for v in (assess_stream(s, now, now_mono, robot, cfg) for s in streams) if v is not None]
+    verdicts += unset_humans(roster, streams, now, now_mono, cfg)
     clearances = [v.clearance_m for v in verdicts if v.clearance_m is not None]
     ages = [v.data_age_s for v in verdicts if v.data_age_s is not None]
     summary: dict[str, Any] = dict(clearance_m=min(clearances) if clearances else None,
@@ -186,6 +211,7 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
         if cfg.degraded_policy == "worst_case" and t.reason in WORST_CASE_REASONS and s.rec is not None:
             h = HumanSet.from_occupancy(s.rec.msg, cfg.base_pose()).worst_case()
             trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
+    failures += unset_humans(roster, streams, now, now_mono, cfg)
     summary: dict[str, Any] = dict(data_age_s=max(ages) if ages else None,
                                    data_stamp=min((t.data_stamp for t in trusted), default=0.0))
     if not trusted and not failures:

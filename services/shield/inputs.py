@@ -14,15 +14,19 @@ from shared.inbox import Inbox, M, Received
 from shared.keys import chunk
 from shared.messages import Occupancy, Roster
 
+DELETED_MEMORY_S = 10.0  # how long a DELETE is remembered (rosters older than that are untrusted anyway)
+
 
 @dataclass(frozen=True)
 class StreamState:
-    """One occupancy key: its newest valid message (or None) and its newest rejection (monotonic s)."""
+    """One occupancy key: its newest valid message (or None), its newest rejection and, for a key its
+    producer deleted (the person left), when that DELETE arrived (monotonic s)."""
 
     key: str
     human: str
     rec: Received[Occupancy] | None
     last_reject_mono: float | None
+    deleted_mono: float | None = None
 
 
 @dataclass(frozen=True)
@@ -59,16 +63,39 @@ class RejectAwareInbox(Inbox[M]):
 
 
 class OccupancyInbox(RejectAwareInbox[Occupancy]):
-    """Occupancy of every person, with the last rejection per key."""
+    """Occupancy of every person, with the last rejection per key and the recent DELETEs: a roster that
+    arrived before a person's DELETE may still name them (motion sends the roster first, but two
+    subscriptions' callbacks can run in either order), which is not a person without sets."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        self._deleted: dict[str, float] = {}
+        super().__init__(*args, **kwargs)
+
+    def handle(self, key: str, payload: bytes) -> Received[Occupancy] | None:
+        rec = super().handle(key, payload)
+        if rec is not None:
+            with self._rej_lock:
+                self._deleted.pop(key, None)
+        return rec
+
+    def forget(self, key: str) -> None:
+        super().forget(key)
+        with self._rej_lock:
+            self._deleted[key] = time.monotonic()
 
     def streams(self) -> list[StreamState]:
         latest = self.latest()
         rejected = self.rejections()
+        now = time.monotonic()
+        with self._rej_lock:
+            for key in [k for k, t in self._deleted.items() if now - t > DELETED_MEMORY_S]:
+                del self._deleted[key]
+            deleted = dict(self._deleted)
         out = []
-        for key in sorted(set(latest) | set(rejected)):
+        for key in sorted(set(latest) | set(rejected) | set(deleted)):
             rec = latest.get(key)
             human = rec.msg.human if rec is not None else _human_of(key)
-            out.append(StreamState(key, human, rec, rejected.get(key)))
+            out.append(StreamState(key, human, rec, rejected.get(key), None if rec is not None else deleted.get(key)))
         return out
 
 

@@ -10,12 +10,12 @@ from services.shield.braking import PathState
 from services.shield.cell import build_cell
 from services.shield.config import ShieldSettings
 from services.shield.decision import cell_empty, decide, decide_verified
-from services.shield.inputs import RosterInbox, RosterState
+from services.shield.inputs import OccupancyInbox, RosterInbox, RosterState, StreamState
 from services.shield.workspace import RobotCapsules
 from shared import keys
 from shared.codec import encode
 from shared.inbox import Received
-from shared.messages import Roster
+from shared.messages import Occupancy, Roster
 from shared.metrics import Counters
 from tests.shield.factory import person_occupancy, stream
 
@@ -61,7 +61,8 @@ def test_fresh_empty_roster_lets_the_robot_run_at_full_speed():
 def test_anything_short_of_a_fresh_empty_roster_stops(why, r, alive):
     v1, v2, res = both([], r, alive)
     assert v1.state == v2.state == "STOP", why
-    assert v1.reason in ("no_data", "producer_lost") and v2.reason in ("no_data", "producer_lost"), why
+    expected = ("no_data", "producer_lost", "unset")  # unset: the roster names h3, who has no occupancy
+    assert v1.reason in expected and v2.reason in expected, why
 
 
 def test_an_empty_roster_never_overrides_an_occupancy():
@@ -86,3 +87,69 @@ def test_roster_inbox_keeps_the_newest_and_its_rejections():
     assert not cell_empty(st, time.time(), time.monotonic(), CFG)  # the newest information is missing
     inbox.handle(keys.OCCUPANCY_ROSTER, encode(msg.model_copy(update={"seq": 1, "stamp": time.time()})))
     assert cell_empty(inbox.state(), time.time(), time.monotonic(), CFG)
+
+
+# ---- a person the roster names without an occupancy here: STOP (their sets were lost on the way)
+
+def test_a_listed_person_without_an_occupancy_stops_the_robot():
+    now = time.time()
+    far = stream(person_occupancy(3.0, stamp=now - 0.03, human="h0"), t_rx_mono=MONO - 0.01)
+    v1, v2, res = both([far], roster(humans=["h0"]))
+    assert v1.state == "CONTINUE" and v2.state == "CONTINUE"  # everyone listed has a set: decide on them
+    v1, v2, res = both([far], roster(humans=["h0", "h1"]))
+    assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "unset", (v1, v2)
+    assert v1.human == v2.human == "h1" and res is None  # braking on the last verified plan
+    v1, v2, _ = both([], roster(humans=["h1"]))
+    assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "unset"
+
+
+def test_only_valid_messages_count_as_a_set():
+    now = time.time()
+    far = stream(person_occupancy(3.0, stamp=now - 0.03, human="h0"), t_rx_mono=MONO - 0.01)
+    long_ago = stream(None, t_rx_mono=0.0, reject_mono=MONO - CFG.reject_hold_s - 1.0, human="h1")
+    v1, v2, _ = both([far, long_ago], roster(humans=["h0", "h1"]))
+    assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "unset"
+
+
+@pytest.mark.parametrize("why, r", [
+    ("no roster", None),
+    ("capture too old", roster(age=CFG.max_data_age_s + 0.01, humans=["h0", "h1"])),
+    ("no roster for longer than the watchdog", roster(rx_ago=CFG.watchdog_s + 0.01, humans=["h0", "h1"])),
+    ("newest roster rejected", roster(reject_ago=0.0, humans=["h0", "h1"])),
+])
+def test_an_untrusted_roster_adds_nobody(why, r):
+    """Rosters are optional (a producer without them works as before); one that fails the trust checks
+    says nothing about who is missing."""
+    now = time.time()
+    far = stream(person_occupancy(3.0, stamp=now - 0.03, human="h0"), t_rx_mono=MONO - 0.01)
+    v1, v2, _ = both([far], r)
+    assert v1.state == v2.state == "CONTINUE", why
+
+
+def test_a_person_deleted_after_the_roster_arrived_has_left():
+    """motion sends the roster without b before b's DELETE, but the shield's two subscriptions may see them
+    in either order: a roster older than the DELETE still naming b is not b without sets."""
+    now = time.time()
+    far = stream(person_occupancy(3.0, stamp=now - 0.03, human="h0"), t_rx_mono=MONO - 0.01)
+    r = roster(humans=["h0", "h1"], rx_ago=0.02)
+    left_after = StreamState(keys.occupancy("h1"), "h1", None, None, deleted_mono=MONO - 0.005)
+    v1, v2, _ = both([far, left_after], r)
+    assert v1.state == v2.state == "CONTINUE"
+    deleted_before = StreamState(keys.occupancy("h1"), "h1", None, None, deleted_mono=MONO - 0.03)
+    v1, v2, _ = both([far, deleted_before], r)  # the roster came after the DELETE and still names h1
+    assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "unset"
+
+
+def test_occupancy_inbox_remembers_a_delete_until_the_key_carries_a_message_again():
+    inbox = OccupancyInbox(None, keys.ALL_OCCUPANCY, Occupancy, Counters(), max_age_s=CFG.max_data_age_s)
+    key = keys.occupancy("h1")
+    inbox.handle(key, encode(person_occupancy(3.0, human="h1")))
+    (st,) = inbox.streams()
+    assert st.rec is not None and st.deleted_mono is None
+    t0 = time.monotonic()
+    inbox.forget(key)
+    (st,) = inbox.streams()
+    assert st.rec is None and st.deleted_mono is not None and st.deleted_mono >= t0 and st.human == "h1"
+    inbox.handle(key, encode(person_occupancy(3.0, human="h1", seq=1)))
+    (st,) = inbox.streams()
+    assert st.rec is not None and st.deleted_mono is None
