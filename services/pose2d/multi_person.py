@@ -8,7 +8,7 @@ seen in one view only is such a missing person (one view cannot give 3D), but it
 nearest track alive for as long as the view sees it (single_view.py), so its occupancy key is not deleted.
 A person seen in one view only whom no track explains gets a provisional track (if its ray crosses the
 guard zone, ``single_view_zone``), published as OOD ``single_view`` until both views see the person, who
-then keeps that id, or until it expires.
+then keeps that id, or until it expires. A pair whose triangulation failed gives its two rays the same way.
 """
 from __future__ import annotations
 
@@ -58,7 +58,15 @@ class MultiPersonEstimator:
             poses.append(pose)
             obs.append(Observation(centroid(pose.joints) if pose.joints is not None else None))
         rays = self._rays(v1, un1, self.stereo.cam1) + self._rays(v2, un2, self.stereo.cam2)
-        step = self.tracker.step(tick.stamp, obs, rays)
+        # A pair whose triangulation failed is two views of someone with no 3D: its rays, like a one-view
+        # person's, keep the track they sight, are explained by a track matched this tick, or start a
+        # provisional track (guard), instead of the person being dropped while others keep the robot going.
+        failed = [self._rays(v1, [p.i1], self.stereo.cam1) + self._rays(v2, [p.i2], self.stereo.cam2)
+                  if pose.joints is None else [] for p, pose in zip(pairs, poses)]
+        failed_rays = [r for rs in failed for r in rs]
+        if failed_rays:
+            self.counters.inc("tracking.failed_pair_rays", len(failed_rays))
+        step = self.tracker.step(tick.stamp, obs, rays + failed_rays)
         self.unaccounted = (len(un1) + len(un2) - len(rays)) + step.unguarded  # too weak to place; no guard
         if step.single_view:
             self.counters.inc("tracking.single_view", len(step.single_view))
@@ -81,14 +89,14 @@ class MultiPersonEstimator:
             self.counters.inc("tracking.expired")
             self.log.info("track %s expired at seq=%d (unseen for > %.2f s)", tid, tick.seq, self.s.track_expire_s)
         out: list[Pose3D] = []
-        for pose, tid in zip(poses, step.ids):
-            if tid is None:  # no 3D at all (failed triangulation) and no track explains it: nothing to place
+        for pose, tid, its_rays in zip(poses, step.ids, failed):
+            if tid is None:  # no 3D at all (failed triangulation): its rays went to the tracker, if it had any
                 self.counters.inc("tracking.dropped")
-                self.unaccounted += 1
+                self.unaccounted += int(not its_rays)
                 continue
             out.append(pose.model_copy(update={"human": tid}))
         for tid in step.missing:
-            where = "seen in one view only" if tid in step.single_view else "not seen in both views"
+            where = "sighted by a viewing ray" if tid in step.single_view else "not seen in both views"
             out.append(self.stereo.ood_pose(tick, tid, source, "missing_person", None, detail=f"track {tid} {where}"))
         for tid in step.provisional:
             out.append(self.stereo.ood_pose(tick, tid, source, "single_view", None,

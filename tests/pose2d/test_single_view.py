@@ -230,3 +230,32 @@ def test_the_other_camera_sights_the_same_provisional_track_and_a_triangulated_p
         step = tr.step(t, [Observation(a), Observation(p)], [right(q)])
         assert step.ids == [aid, pid] and t < 1.0
     assert step.merged == [qid] and tr.live_ids() == sorted([aid, pid])
+
+
+def test_a_pair_whose_triangulation_fails_stops_the_robot_instead_of_vanishing():
+    """Both views see B but B's triangulation fails its checks (here: beyond ``max_abs_m``), while A is
+    tracked. B used to be dropped (counted unaccounted only), so a shield decided on A alone; now B's two
+    viewing rays start a provisional track like a one-view person's, published OOD ``single_view``."""
+    calib = rig(distance=4.0, baseline=2.0)
+    a_at, b_at = np.array([-0.6, 0.0, 0.0]), np.array([0.6, 3.4, 0.0])  # B: |y| > max_abs_m = 3.2
+    for guard in (True, False):
+        s = Pose2DSettings(ood_rate=0.0, max_abs_m=3.2, single_view_guard=guard, cross_view="fixed")
+        est = MultiPersonEstimator(calib, s, Counters())
+        det = SimulatedDetector(s, calib)
+        t0 = time.time() - 100
+        for k in range(20):
+            truths = (sim_truth(calib, STANDING + a_at, k, t0 + k * DT, human="pa"),
+                      sim_truth(calib, STANDING + b_at, k, t0 + k * DT, human="pb"))
+            assert all(t.in_view.all() for t in truths)  # both people fully in both views
+            tick = StereoInput(t0 + k * DT, k, est.cams, truths=truths)
+            poses = est.estimate(tick, det.detect(tick), "simulated")
+        assert est.counters.get("tracking.dropped") >= 19  # B never triangulates
+        valid = [p for p in poses if not p.ood]
+        assert len(valid) == 1 and np.linalg.norm(valid[0].joints.mean(0) - (STANDING + a_at).mean(0)) < 0.15
+        if guard:
+            (b,) = [p for p in poses if p.ood]
+            assert b.ood_reason == "single_view" and est.unaccounted == 0
+            assert est.counters.get("tracking.failed_pair_rays") >= 38
+        else:  # no guard: nothing published for B, and the roster says B's detections reached no id (one
+            # of B's rays passes within the gate of A, who then explains it)
+            assert len(poses) == 1 and est.unaccounted >= 1
