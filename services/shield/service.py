@@ -107,6 +107,12 @@ def make_command(cfg: ShieldSettings, seq: int, now: float, tick: Tick) -> Shiel
         data_stamp=v.data_stamp, valid_until=now + cfg.command_validity_s, plan_t=tick.plan_t, plan_q=tick.plan_q)
 
 
+def status_humans(streams: list[StreamState]) -> list[str]:
+    """The people the status names: every key with a message, valid or not (a key only remembered for its
+    DELETE is a person who left)."""
+    return sorted({x.human for x in streams if x.rec is not None or x.last_reject_mono is not None})
+
+
 def advisory_flags(streams: list[StreamState]) -> list[str]:
     """The advisory monitor flags (e.g. ``aci_drift``) of the current occupancy messages, for the status;
     ``input_missing`` is not advisory (the decision already treats it as missing data)."""
@@ -166,7 +172,7 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
                 snap = counters.snapshot()
                 snap["cycle_overruns"] = timer.overruns
                 pub_status.put(encode(make_status(cfg, n, now, tick, timer, snap,
-                                                  sorted({x.human for x in streams}), sp, advisory_flags(streams))))
+                                                  status_humans(streams), sp, advisory_flags(streams))))
                 counters.inc("published.status")
             if tick.checked:
                 counters.inc("failsafe.candidates", tick.checked)

@@ -153,3 +153,16 @@ def test_occupancy_inbox_remembers_a_delete_until_the_key_carries_a_message_agai
     inbox.handle(key, encode(person_occupancy(3.0, human="h1", seq=1)))
     (st,) = inbox.streams()
     assert st.rec is not None and st.deleted_mono is None
+
+
+def test_the_status_names_nobody_who_left():
+    from services.shield.service import status_humans
+
+    inbox = OccupancyInbox(None, keys.ALL_OCCUPANCY, Occupancy, Counters(), max_age_s=CFG.max_data_age_s)
+    for h in ("h0", "h1"):
+        inbox.handle(keys.occupancy(h), encode(person_occupancy(3.0, human=h)))
+    assert status_humans(inbox.streams()) == ["h0", "h1"]
+    inbox.forget(keys.occupancy("h1"))
+    assert status_humans(inbox.streams()) == ["h0"] and len(inbox.streams()) == 2
+    inbox.handle(keys.occupancy("h1"), b"\x93garbage")  # garbage on the key after the DELETE: named again
+    assert status_humans(inbox.streams()) == ["h0", "h1"]
