@@ -35,7 +35,9 @@ class MotionSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="HRC_MOTION_", extra="ignore")
 
     humans: CsvList = Field(default_factory=lambda: ["*"],
-                            description="human ids to track; '*' = every id seen on hrc/pose/*/pose3d")
+                            description="human ids to track; '*' = every id seen on hrc/pose/*/pose3d (a fixed "
+                                        "list ignores the others, and a shield stops for a person pose2d's roster "
+                                        "names that has no sets)")
     k_in: int = Field(50, ge=2, description="K_I: pose buffer length (frames)")
     k_pred: int = Field(10, ge=1, description="K_P: predicted steps (frames)")
     rate_hz: float = Field(25.0, gt=0.0, le=1000.0, description="camera / pose3d rate f_cam (Hz)")
