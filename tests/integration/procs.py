@@ -5,8 +5,11 @@ import os
 import subprocess
 import sys
 
+import numpy as np
+
 from shared import keys
 from shared.codec import encode
+from shared.messages import Pose3D
 from tests.conftest import ROOT
 
 
@@ -31,3 +34,9 @@ def stop(procs: list[subprocess.Popen], *declared: object) -> list[str]:
 def serve_calibration(session, calib):  # type: ignore[no-untyped-def]
     """The camera service's calibration queryable, answered by the test."""
     return session.declare_queryable(keys.CALIBRATION, lambda q: q.reply(keys.CALIBRATION, encode(calib)))
+
+
+def valid_pose(human: str, seq: int, stamp: float, joints: np.ndarray) -> Pose3D:
+    """A valid pose3d as pose2d publishes it (1 cm std per axis), for tests that play pose2d."""
+    return Pose3D(seq=seq, stamp=stamp, human=human, joints=joints, covs=np.tile(1e-4 * np.eye(3), (len(joints), 1, 1)),
+                  ood=False, source="test")

@@ -12,17 +12,12 @@ import numpy as np
 
 from shared import keys
 from shared.codec import decode, encode
-from shared.messages import Pose3D, Roster, ShieldStatus
-from tests.integration.procs import start, stop
+from shared.messages import Roster, ShieldStatus
+from tests.integration.procs import start, stop, valid_pose
 
 STARTUP_S = 40.0
 FAR = np.linspace([3.0, 0.0, 0.1], [3.3, 0.3, 1.7], 13)  # 3 m from the robot base (world origin)
 STALE_S = 1.0  # older than motion's max_pose_age_s: rejected on arrival
-
-
-def _pose(human: str, seq: int, stamp: float) -> Pose3D:
-    return Pose3D(seq=seq, stamp=stamp, human=human, joints=FAR, covs=np.tile(1e-4 * np.eye(3), (13, 1, 1)),
-                  ood=False, source="test")
 
 
 def test_a_listed_person_without_sets_stops_the_robot(router_endpoint, client_factory):
@@ -58,9 +53,9 @@ def test_a_listed_person_without_sets_stops_the_robot(router_endpoint, client_fa
                     break
                 t_next = now + 2.0
             humans = ["a"] if phase[0] == "a_only" else ["a", "b"]
-            pubs["a"].put(encode(_pose("a", seq, stamp)))
+            pubs["a"].put(encode(valid_pose("a", seq, stamp, FAR)))
             if "b" in humans:
-                pubs["b"].put(encode(_pose("b", seq, stamp - STALE_S)))
+                pubs["b"].put(encode(valid_pose("b", seq, stamp - STALE_S, FAR)))
             pub_roster.put(encode(Roster(seq=seq, stamp=stamp, humans=humans, unaccounted=0, source="test")))
             seq += 1
             time.sleep(0.04)

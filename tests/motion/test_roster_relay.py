@@ -13,15 +13,11 @@ import zenoh
 
 from shared import keys
 from shared.codec import decode, encode
-from shared.messages import Pose3D, Roster
+from shared.messages import Roster
 from tests.conftest import ROOT
+from tests.integration.procs import valid_pose
 
 JOINTS = np.linspace([0.0, 1.5, 0.1], [0.3, 1.8, 1.7], 13)
-
-
-def _pose(human: str, seq: int, stamp: float) -> Pose3D:
-    return Pose3D(seq=seq, stamp=stamp, human=human, joints=JOINTS, covs=np.tile(1e-4 * np.eye(3), (13, 1, 1)),
-                  ood=False, source="test")
 
 
 def test_relay_and_prompt_delete_of_a_person_pose2d_dropped(router_endpoint, client_factory):
@@ -59,7 +55,7 @@ def test_relay_and_prompt_delete_of_a_person_pose2d_dropped(router_endpoint, cli
                 t_drop = now + 1.0
             humans = ["a", "b"] if t_drop is None or now < t_drop else ["a"]
             for h in humans:
-                pubs[h].put(encode(_pose(h, seq, stamp)))
+                pubs[h].put(encode(valid_pose(h, seq, stamp, JOINTS)))
             pub_roster.put(encode(Roster(seq=seq, stamp=stamp, humans=humans, unaccounted=0, source="test")))
             seq += 1
             if t_drop is not None and now > t_drop + 1.5:
@@ -111,7 +107,7 @@ def test_rosters_of_two_pose2d_instances_are_not_relayed(router_endpoint, client
             if t_alone is None and started:  # the service relays p1 alone; now p2 (tracking b) joins for 2 s
                 t_both = now
                 t_alone = now + 2.0
-            pose_pub.put(encode(_pose("b", seq, stamp)))
+            pose_pub.put(encode(valid_pose("b", seq, stamp, JOINTS)))
             pubs["p1"].put(encode(Roster(seq=seq, stamp=stamp, humans=[], unaccounted=0, source="test")))
             if t_alone is not None and now < t_alone:
                 pubs["p2"].put(encode(Roster(seq=seq, stamp=stamp, humans=["b"], unaccounted=0, source="test")))
