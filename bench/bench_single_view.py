@@ -54,6 +54,7 @@ from services.pose2d.simulated_detector import SimulatedDetector
 from shared.base_pose import WORLD_ORIGIN
 from shared.metrics import Counters
 from tools.coverage import HIPS, coverage_grid, plot, sim_cameras, views_seeing
+from tools.coverage import summary as coverage_summary
 
 RESULTS = Path(__file__).parent / "results"
 PERIOD_S = 0.04  # 25 Hz, as the camera service
@@ -163,11 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     summary = {g: summarise(rows[g]) for g in GUARDS}
 
     grid, dist = coverage_grid(cameras, WORLD_ORIGIN, extent_m=COVER_EXTENT_M, step_m=0.1)
-    coverage = {"both_pct": round(100 * float((grid == 2).sum()) / grid.size, 1),
-                "one_pct": round(100 * float((grid == 1).sum()) / grid.size, 1),
-                "none_pct": round(100 * float((grid == 0).sum()) / grid.size, 1),
-                "extent_m": COVER_EXTENT_M, "step_m": 0.1,
-                "two_view_radius_m": round(float(dist[grid < 2].min()), 2)}
+    # shares of the whole map: a disc through its corners holds every cell
+    coverage = {**coverage_summary(grid, dist, radius_m=round(COVER_EXTENT_M * math.sqrt(2.0), 2)),
+                "extent_m": COVER_EXTENT_M, "step_m": 0.1}
     png = args.out.with_name(args.out.stem + "_coverage.png")
     plot(grid, COVER_EXTENT_M, cameras, WORLD_ORIGIN, args.near_m, png,
          "Views seeing a standing person: grey none, orange one, green both", marks=[

@@ -239,8 +239,9 @@ class Roster(Stamped):
     Why: without it an empty cell and a silent pipeline look the same (no occupancy at all), so a shield
     could only stop. pose2d sends one per processed stereo tick (``hrc/roster/pose3d/<instance>``); motion
     relays it with the ids it still holds sets for (``hrc/roster/occupancy``). ``unaccounted`` counts
-    detections of that capture that reached no published id (a failed triangulation, a detection too weak
-    to place): a cell is known to be clear only when ``humans`` is empty and ``unaccounted`` is 0."""
+    detections of that capture that reached no published id (too weak to place a viewing ray; with
+    pose2d's single-view guard off, a ray nobody explains): a cell is known to be clear only when
+    ``humans`` is empty and ``unaccounted`` is 0."""
 
     humans: list[str]
     unaccounted: int = Field(ge=0)

@@ -135,11 +135,15 @@ class PersonTracker:
         self._next += 1
         return tid
 
+    def _gate_since(self, last: float, stamp: float) -> float:
+        """The gate (m) grown with the time since ``last``: how far the person may have walked since."""
+        return self.gate_m + self.gate_speed_mps * max(stamp - last, 0.0)
+
     def _gate(self, t: PersonTrack, stamp: float) -> float:
-        return self.gate_m + self.gate_speed_mps * max(stamp - t.last_seen, 0.0)
+        return self._gate_since(t.last_seen, stamp)
 
     def _ray_gate(self, p: ProvisionalTrack, stamp: float) -> float:
-        return self.gate_m + self.gate_speed_mps * max(stamp - p.last_sighted, 0.0)
+        return self._gate_since(p.last_sighted, stamp)
 
     def step(self, stamp: float, obs: list[Observation], rays: Sequence[ViewRay] = ()) -> TrackStep:
         tracks = list(self.tracks.values())

@@ -12,6 +12,9 @@ from shared.codec import encode
 from shared.messages import Pose3D
 from tests.conftest import ROOT
 
+# motion with ISO 13855 sets from a constant-velocity predictor and SLU off: no model to load, fast to start
+MOTION_ISO = ("--predictor", "constant_velocity", "--mode", "iso13855", "--slu", "")
+
 
 def start(module: str, endpoint: str, *args: str) -> subprocess.Popen:
     """``python -m <module>`` connected to ``endpoint``; stderr (its log) kept for the failure message."""

@@ -11,7 +11,7 @@ import numpy as np
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Roster, ShieldCommand, ShieldStatus
-from tests.integration.procs import serve_calibration, start, stop
+from tests.integration.procs import MOTION_ISO, serve_calibration, start, stop
 from tests.pose2d.rig import STANDING, rig, sim_truth
 
 STARTUP_S = 40.0
@@ -41,8 +41,7 @@ def test_empty_cell_runs_person_stops_gone_runs_again(router_endpoint, client_fa
     procs = [
         start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed",
                "--track-expire-s", "0.5"),
-        start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
-               "--slu", "", "--max-anchor-age-s", "0.4", "--track-expire-s", "1.0"),
+        start("services.motion", router_endpoint, *MOTION_ISO, "--max-anchor-age-s", "0.4", "--track-expire-s", "1.0"),
         start("services.shield", router_endpoint),
     ]
     t_left = None
@@ -105,8 +104,7 @@ def test_empty_cell_stops_within_200_ms_when_cameras_or_pose2d_go_silent(router_
     sub = session.declare_subscriber(keys.shield_command("panda"), on_cmd)
     pub = session.declare_publisher(keys.sim_truth("p"))
     procs = [start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed"),
-             start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
-                    "--slu", ""),
+             start("services.motion", router_endpoint, *MOTION_ISO),
              start("services.shield", router_endpoint)]
     seq = 0
 

@@ -15,7 +15,7 @@ import numpy as np
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Pose3D, ShieldStatus
-from tests.integration.procs import serve_calibration, start, stop
+from tests.integration.procs import MOTION_ISO, serve_calibration, start, stop
 from tests.pose2d.rig import STANDING, rig, sim_truth
 
 STARTUP_S = 40.0
@@ -45,8 +45,7 @@ def test_one_view_person_stops_the_robot_then_keeps_its_id(router_endpoint, clie
     pubs = {h: session.declare_publisher(keys.sim_truth(h)) for h in ("pa", "pb")}
     procs = [
         start("services.pose2d", router_endpoint, "--ood-rate", "0", "--cross-view", "fixed"),
-        start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
-               "--slu", ""),
+        start("services.motion", router_endpoint, *MOTION_ISO),
         start("services.shield", router_endpoint),
     ]
     try:

@@ -13,7 +13,7 @@ import numpy as np
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Roster, ShieldStatus
-from tests.integration.procs import start, stop, valid_pose
+from tests.integration.procs import MOTION_ISO, start, stop, valid_pose
 
 STARTUP_S = 40.0
 FAR = np.linspace([3.0, 0.0, 0.1], [3.3, 0.3, 1.7], 13)  # 3 m from the robot base (world origin)
@@ -34,8 +34,7 @@ def test_a_listed_person_without_sets_stops_the_robot(router_endpoint, client_fa
     pubs = {h: session.declare_publisher(keys.pose3d(h)) for h in ("a", "b")}
     pub_roster = session.declare_publisher(keys.pose_roster("p1"))
     procs = [
-        start("services.motion", router_endpoint, "--predictor", "constant_velocity", "--mode", "iso13855",
-               "--slu", ""),
+        start("services.motion", router_endpoint, *MOTION_ISO),
         start("services.shield", router_endpoint),
     ]
     try:

@@ -15,7 +15,7 @@ from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Roster
 from tests.conftest import ROOT
-from tests.integration.procs import valid_pose
+from tests.integration.procs import MOTION_ISO, valid_pose
 
 JOINTS = np.linspace([0.0, 1.5, 0.1], [0.3, 1.8, 1.7], 13)
 
@@ -41,7 +41,7 @@ def test_relay_and_prompt_delete_of_a_person_pose2d_dropped(router_endpoint, cli
     pub_roster = sess.declare_publisher(keys.pose_roster("p1"))
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.motion", "--zenoh-connect", router_endpoint,
-         "--predictor", "constant_velocity", "--mode", "iso13855", "--slu", "", "--track-expire-s", "3.0"],
+         *MOTION_ISO, "--track-expire-s", "3.0"],
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
     t_drop = None
@@ -94,8 +94,7 @@ def test_rosters_of_two_pose2d_instances_are_not_relayed(router_endpoint, client
     pubs = {p: sess.declare_publisher(keys.pose_roster(p)) for p in ("p1", "p2")}
     pose_pub = sess.declare_publisher(keys.pose3d("b"))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.motion", "--zenoh-connect", router_endpoint,
-         "--predictor", "constant_velocity", "--mode", "iso13855", "--slu", ""],
+        [sys.executable, "-m", "services.motion", "--zenoh-connect", router_endpoint, *MOTION_ISO],
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
     try:
