@@ -2,8 +2,10 @@
 
 1. CPU latency per frame of ultralytics' stock fused ``predict()`` and of our sigma path
    (services/pose2d/yolo_detector.py: letterbox, fused model keeping the sigma conv, NMS, mapping to
-   13 joints with covariance), same weights, same image, interleaved in one run. Without ``--weights``
-   the weights are random (built from the bundled yolo26n-pose.yaml, offline): latency only.
+   13 joints with covariance), same weights, same image, interleaved in one run (the order rotates each
+   frame; the overhead is also given as the median of the per-frame ratio, which shares each frame's
+   load). Without ``--weights`` the weights are random (built from the bundled yolo26n-pose.yaml,
+   offline): latency only.
 2. 3D chi-square 95 % coverage on held-out SIMULATED noisy projections (scenario seeds not used for the
    artefact): raw detector sigma vs the shipped artefact models/pose2d_uncertainty_sim.json.
 3. Tracking on the two_person scenario (simulated detector): id switches, ids created, matched frames.
@@ -91,25 +93,31 @@ def bench_latency(weights: str, frames: int, imgsz: int, nms_free: bool) -> dict
         stock.predict(img, **kw)
         ours.detect_image("cam0", img)
         plain_frame()
-    t_stock, t_ours, t_plain, n_stock, n_ours = [], [], [], 0, 0
-    for _ in range(frames):  # interleaved, so load changes hit both alike
-        t0 = time.perf_counter()
-        r = stock.predict(img, **kw)
-        t_stock.append(time.perf_counter() - t0)
-        n_stock = len(r[0].boxes)
-        t0 = time.perf_counter()
-        d = ours.detect_image("cam0", img)
-        t_ours.append(time.perf_counter() - t0)
-        n_ours = len(d)
-        t0 = time.perf_counter()
-        plain_frame()
-        t_plain.append(time.perf_counter() - t0)
+    def stock_frame() -> int:
+        return len(stock.predict(img, **kw)[0].boxes)
+
+    def ours_frame() -> int:
+        return len(ours.detect_image("cam0", img))
+
+    paths = {"stock": stock_frame, "ours": ours_frame, "plain": plain_frame}
+    times: dict[str, list[float]] = {k: [] for k in paths}
+    counts: dict[str, int] = {}
+    order = list(paths)
+    for i in range(frames):  # interleaved, so load changes hit all alike; the order rotates so none always runs first
+        for name in order[i % 3:] + order[:i % 3]:
+            t0 = time.perf_counter()
+            counts[name] = paths[name]()
+            times[name].append(time.perf_counter() - t0)
+    t_stock, t_ours, t_plain = (np.asarray(times[k]) for k in order)
+    n_stock, n_ours = counts["stock"], counts["ours"]
     if tmp is not None:
         os.unlink(tmp.name)
     s50, o50, p50 = (float(np.median(t) * 1e3) for t in (t_stock, t_ours, t_plain))
     return {"stock_p50": s50, "sigma_p50": o50, "ours_without_sigma_p50": p50,
             "sigma_vs_without_pct": 100.0 * (o50 / p50 - 1.0), "stock_min": float(min(t_stock) * 1e3),
-            "sigma_min": float(min(t_ours) * 1e3), "overhead_p50_pct": 100.0 * (o50 / s50 - 1.0), "frames": frames,
+            "sigma_min": float(min(t_ours) * 1e3), "overhead_p50_pct": 100.0 * (o50 / s50 - 1.0),
+            # the same frame's two timings share its load: the median of their ratio is the steadier figure
+            "overhead_paired_median_pct": float(100.0 * (np.median(t_ours / t_stock) - 1.0)), "frames": frames,
             "imgsz": imgsz, "image": "640x480", "branch": "one-to-one (NMS-free)" if nms_free else "one-to-many + NMS",
             "weights": "random (yolo26n-pose.yaml)" if tmp is not None else weights,
             "detections_stock": n_stock, "detections_sigma": n_ours, "torch_threads": torch.get_num_threads()}
@@ -170,7 +178,7 @@ def bench_tracking(frames: int, seed: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", default="", help="YOLO26-pose checkpoint (default: random weights, offline)")
-    ap.add_argument("--frames", type=int, default=25, help="timed frames per path")
+    ap.add_argument("--frames", type=int, default=100, help="timed frames per path")
     ap.add_argument("--imgsz", type=int, default=640)
     ap.add_argument("--nms-free", action="store_true", help="time the one-to-one branch")
     ap.add_argument("--coverage-seeds", type=int, default=20)
@@ -188,10 +196,12 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_latency:
         out["latency_ms"] = bench_latency(args.weights, args.frames, args.imgsz, args.nms_free)
         lat = out["latency_ms"]
-        log.info("latency per frame (CPU, %s, %s): stock predict p50 %.1f ms, ours with sigma p50 %.1f ms (%+.1f %%); "
-                 "min %.1f / %.1f ms; our pipeline on the stock fused head (no sigma) p50 %.1f ms (sigma costs %+.1f %%)",
+        log.info("latency per frame (CPU, %s, %s): stock predict p50 %.1f ms, ours with sigma p50 %.1f ms "
+                 "(%+.1f %%; paired per-frame median %+.1f %%, %d frames); min %.1f / %.1f ms; our pipeline on "
+                 "the stock fused head (no sigma) p50 %.1f ms (sigma costs %+.1f %%)",
                  lat["branch"], lat["weights"], lat["stock_p50"], lat["sigma_p50"], lat["overhead_p50_pct"],
-                 lat["stock_min"], lat["sigma_min"], lat["ours_without_sigma_p50"], lat["sigma_vs_without_pct"])
+                 lat["overhead_paired_median_pct"], lat["frames"], lat["stock_min"], lat["sigma_min"],
+                 lat["ours_without_sigma_p50"], lat["sigma_vs_without_pct"])
     out["coverage3d_95"] = bench_coverage(args.coverage_seeds)
     c = out["coverage3d_95"]
     log.info("3D chi2 95 %% coverage on held-out simulated projections: raw %.3f, scaled %.3f, calibrated %.3f "
