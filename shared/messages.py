@@ -240,12 +240,24 @@ class Roster(Stamped):
     could only stop. pose2d sends one per processed stereo tick (``hrc/roster/pose3d/<instance>``); motion
     relays it with the ids it still holds sets for (``hrc/roster/occupancy``). ``unaccounted`` counts
     detections of that capture that reached no published id (too weak to place a viewing ray; with
-    pose2d's single-view guard off, a ray nobody explains): a cell is known to be clear only when
-    ``humans`` is empty and ``unaccounted`` is 0."""
+    pose2d's single-view guard off, a ray nobody explains). ``blind_views`` names the cameras whose image
+    of that capture could not have shown a person (value: why, ``low_contrast`` for a covered lens, a dark
+    room or glare, ``frozen`` for a camera repeating its last image; services/pose2d/view_health.py): no
+    detection there says nothing about the cell. A cell is known to be clear only when ``humans`` is
+    empty, ``unaccounted`` is 0 and no view is blind."""
 
     humans: list[str]
     unaccounted: int = Field(ge=0)
     source: str  # 'simulated' | 'yolo' | ...
+    blind_views: dict[str, str] = Field(default_factory=dict)  # cam -> reason
+
+    @field_validator("blind_views")
+    @classmethod
+    def _views(cls, v: dict[str, str]) -> dict[str, str]:
+        bad = [c for c, why in v.items() if not c or not why]
+        if bad:
+            raise WireError("schema", f"blind_views {v!r}: each camera needs a name and a reason")
+        return v
 
     @field_validator("humans")
     @classmethod

@@ -255,7 +255,8 @@ class MotionService:
         humans = sorted(listed | (set(self.tracks) - set(left)))
         # The roster goes out before the deletes: a shield stops for a listed person without an occupancy.
         self.pub_roster.put(encode(Roster(seq=self.roster_seq, stamp=msg.stamp, humans=humans,
-                                          unaccounted=msg.unaccounted, source=msg.source)))
+                                          unaccounted=msg.unaccounted, source=msg.source,
+                                          blind_views=msg.blind_views)))
         self.roster_seq += 1
         self.counters.inc("published.roster")
         for human in left:

@@ -52,6 +52,12 @@ class Pose2DSettings(BaseSettings):
     slu_2d_basis: str = Field("", description="SLU_2D basis (python -m services.pose2d.slu_2d build; its calibrated "
                               "<stem>_tau.json must sit beside it): with backend='yolo' every detection gets an SLU_2D "
                               "score and a view scoring above tau is OOD ('slu_2d'); empty: no score")
+    # ---- image health (image backends; view_health.py): a view that cannot show a person is blind
+    view_min_contrast: float = Field(2.5, ge=0, le=255, description="a view whose grey image, averaged down to "
+                                     "20x15, has a std below this (grey levels) is blind ('low_contrast': covered, "
+                                     "dark, glare); 0: no check")
+    view_frozen_frames: int = Field(3, ge=0, description="a view whose image is byte-identical this many captures in "
+                                    "a row is blind ('frozen'; simulated frames exempt); 0: no check, 1 is refused")
     # ---- several people (association across views, tracking across frames)
     multi_person: bool = Field(True, description="associate and track several people (ids prefix+n); off: "
                                "the best person per view, published under the simulator's human id")
@@ -107,6 +113,8 @@ class Pose2DSettings(BaseSettings):
         if self.slu_2d_basis and self.backend != "yolo":
             raise ValueError("slu_2d_basis scores YOLO26-pose detections: it needs backend='yolo' (the simulated "
                              "backend draws its own OOD events)")
+        if self.view_frozen_frames == 1:
+            raise ValueError("view_frozen_frames=1 would call every image frozen: use 0 (off) or >= 2")
         GuardZone.parse(self.single_view_zone)  # refuse a malformed zone at start
         if self.cams and len(self.cams) != 2:
             raise ValueError(f"cams={self.cams}: stereo triangulation takes exactly two cameras")

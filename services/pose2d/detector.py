@@ -49,6 +49,7 @@ class StereoInput:
     images: dict[str, np.ndarray] = field(default_factory=dict)  # cam -> HxWx3 BGR uint8
     truth: SimTruth | None = None  # single-person ticks (kept for the one-person pipeline and tests)
     truths: tuple[SimTruth, ...] = ()  # every simulated person of this tick (several-people scenes)
+    blind: dict[str, str] = field(default_factory=dict)  # cam -> why its image cannot show a person (view_health.py)
 
     @property
     def all_truths(self) -> tuple[SimTruth, ...]:

@@ -4,10 +4,12 @@ Frames of the two triangulation cameras arrive on ``hrc/camera/<cam>/frame``; th
 views of one capture (same seq, stamps within tolerance). A detector slower than the camera keeps up by
 dropping: the inbox keeps a short queue, stale frames are rejected by capture stamp, and a pair whose
 stamp is already older than ``stale_s`` when its turn comes is skipped (counted), so latency stays
-bounded and old images never become poses."""
+bounded and old images never become poses. Each view's image is checked before detection
+(view_health.py): a covered, dark or frozen view is blind for that tick."""
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import cv2
@@ -16,6 +18,7 @@ import numpy as np
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import StereoInput
 from services.pose2d.pairing import StereoPairer
+from services.pose2d.view_health import ViewHealth
 from shared import keys
 from shared.inbox import Inbox
 from shared.messages import Frame
@@ -37,9 +40,19 @@ def frame_image(frame: Frame) -> np.ndarray:
     return img
 
 
+def stereo_input(pair: Sequence[Frame], cams: tuple[str, ...], health: ViewHealth) -> StereoInput:
+    """The stereo tick of one frame pair: decoded images, and the views whose image cannot show a person
+    (``blind``); ValueError when a frame does not decode."""
+    images = {f.cam: frame_image(f) for f in pair}
+    checks = {f.cam: health.check(f.cam, images[f.cam], f.source) for f in pair}
+    return StereoInput(stamp=pair[0].stamp, seq=pair[0].seq, cams=cams, images=images,
+                       blind={c: why for c, why in checks.items() if why})
+
+
 def run_images(ctx: ServiceContext[Pose2DSettings], node: "Pose2DNode") -> None:
     s, log = ctx.settings, ctx.log
     cams = node.estimator.cams
+    health = ViewHealth(s.view_min_contrast, s.view_frozen_frames)
     pairer = StereoPairer(cams, ctx.counters)
     inbox = Inbox(ctx.session, keys.ALL_FRAMES, Frame, ctx.counters, max_age_s=s.stale_s, queue=FRAME_QUEUE,
                   name="frame", logger=log)
@@ -54,11 +67,11 @@ def run_images(ctx: ServiceContext[Pose2DSettings], node: "Pose2DNode") -> None:
                         ctx.counters.inc("pairs.stale_skipped")
                     else:
                         try:
-                            images = {f.cam: frame_image(f) for f in pair}
+                            tick = stereo_input(pair, cams, health)
                         except ValueError as exc:
                             ctx.counters.reject("decode", keys.camera_frame(pair[0].cam), str(exc), log)
                         else:
-                            node.on_tick(StereoInput(stamp=pair[0].stamp, seq=pair[0].seq, cams=cams, images=images))
+                            node.on_tick(tick)
             if time.monotonic() - last_log >= s.log_every_s:
                 last_log = time.monotonic()
                 log.info("triangulation ms p50/p99 %.3f/%.3f; counters %s", *node.estimator.triangulation_ms(),

@@ -16,7 +16,7 @@ import zenoh
 
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.cross_view import CrossViewModel
-from services.pose2d.detector import Detector2D, StereoInput
+from services.pose2d.detector import Detection2D, Detector2D, StereoInput
 from services.pose2d.multi_person import MultiPersonEstimator
 from services.pose2d.pairing import TruthGrouper
 from services.pose2d.simulated_detector import SimulatedDetector
@@ -124,6 +124,7 @@ class Pose2DNode:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._pub_roster = safety_publisher(session, keys.pose_roster(instance)) if self.multi else None
         self._roster_seq = 0
+        self._blind: dict[str, str] = {}  # the last tick's blind views (logged when that changes)
         self._last_error_log = -1e9
         log.info("triangulating from cameras %s", list(self.estimator.cams))
 
@@ -153,7 +154,7 @@ class Pose2DNode:
         single = f"{self.s.track_prefix}0"  # multi_person off: one person, one id
         ok = False
         try:
-            dets = self.detector.detect(tick)
+            dets = self._seen(tick, self.detector.detect(tick))
             if self.multi is None:
                 poses = [self.estimator.estimate(tick, dets, single, self.detector.source)]
             else:
@@ -169,10 +170,27 @@ class Pose2DNode:
         if ok and self.multi is not None and self._pub_roster is not None:  # after the poses: a consumer has them first
             self._pub_roster.put(encode(Roster(seq=self._roster_seq, stamp=tick.stamp,
                                                humans=sorted(p.human for p in poses),
-                                               unaccounted=self.multi.unaccounted, source=self.detector.source)))
+                                               unaccounted=self.multi.unaccounted, source=self.detector.source,
+                                               blind_views=dict(sorted(tick.blind.items())))))
             self._roster_seq += 1
             self.counters.inc("published.roster")
         return poses
+
+    def _seen(self, tick: StereoInput, dets: dict[str, list[Detection2D]]) -> dict[str, list[Detection2D]]:
+        """The detections of the views that can see: a blind view's are dropped (a frozen image shows the
+        past; view_health.py), and a view turning blind or seeing again is logged once."""
+        for cam in sorted(set(tick.blind) | set(self._blind)):
+            why = tick.blind.get(cam, "")
+            if why:
+                self.counters.inc(f"view.blind.{why}")
+            if why != self._blind.get(cam, ""):
+                if why:
+                    self.log.warning("camera %s is blind (%s) from seq=%d: its detections are dropped and the "
+                                     "shield stops until it sees again", cam, why, tick.seq)
+                else:
+                    self.log.info("camera %s sees again at seq=%d", cam, tick.seq)
+        self._blind = dict(tick.blind)
+        return {c: ([] if c in tick.blind else d) for c, d in dets.items()}
 
     def on_truths(self, truths: list[SimTruth]) -> list[Pose3D]:
         """One simulated tick (every person's truth of one seq)."""

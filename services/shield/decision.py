@@ -9,7 +9,8 @@ clearance <= stop_distance -> STOP, <= slow_distance -> SLOW, else CONTINUE. OOD
 sound (ISO 13855 growth from the last valid pose) and are used, but never give CONTINUE. The cell's
 state is the worst over persons; a lost producer is STOP; no occupancy at all is STOP too, unless the
 producer's fresh roster says the cameras saw nobody (:func:`cell_empty`): then the robot may run at full
-speed. A person that fresh roster names without an occupancy here is STOP (:func:`unset_humans`)."""
+speed. A person that fresh roster names without an occupancy here is STOP (:func:`unset_humans`), and
+so is a cell one of whose cameras that roster calls blind (:func:`blind_views`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -110,7 +111,18 @@ def cell_empty(roster: RosterState | None, now: float, now_mono: float, cfg: Shi
     detection. An empty cell is a claim the perception makes at every capture; the lack of any occupancy
     alone is not (it is also what a silent pipeline looks like)."""
     rec = trusted_roster(roster, now, now_mono, cfg)
-    return rec is not None and not rec.msg.humans and rec.msg.unaccounted == 0
+    return rec is not None and not rec.msg.humans and rec.msg.unaccounted == 0 and not rec.msg.blind_views
+
+
+def blind_views(roster: RosterState | None, now: float, now_mono: float, cfg: ShieldSettings) -> list[Verdict]:
+    """A STOP verdict when the trusted roster names a camera that could not see at that capture (covered,
+    dark, frozen: Roster.blind_views): the perception cannot vouch for the part of the cell only that view
+    covers, so neither an empty roster nor the other people's sets may run the robot."""
+    rec = trusted_roster(roster, now, now_mono, cfg)
+    if rec is None or not rec.msg.blind_views:
+        return []
+    views = ", ".join(f"{c} ({why})" for c, why in sorted(rec.msg.blind_views.items()))
+    return [Verdict("STOP", "blind_view", f"camera {views} cannot see at {rec.msg.stamp:.3f}")]
 
 
 def unset_humans(roster: RosterState | None, streams: list[StreamState], now: float, now_mono: float,
@@ -159,7 +171,7 @@ def decide(streams: list[StreamState], now: float, now_mono: float, producer_ali
     """The cell's verdict (worst person; STOP without data or producer, CONTINUE for a cell the roster
     says is empty) and each person's verdict."""
     verdicts = [v for v in (assess_stream(s, now, now_mono, robot, cfg) for s in streams) if v is not None]
-    verdicts += unset_humans(roster, streams, now, now_mono, cfg)
+    verdicts += unset_humans(roster, streams, now, now_mono, cfg) + blind_views(roster, now, now_mono, cfg)
     clearances = [v.clearance_m for v in verdicts if v.clearance_m is not None]
     ages = [v.data_age_s for v in verdicts if v.data_age_s is not None]
     summary: dict[str, Any] = dict(clearance_m=min(clearances) if clearances else None,
@@ -211,7 +223,7 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
         if cfg.degraded_policy == "worst_case" and t.reason in WORST_CASE_REASONS and s.rec is not None:
             h = HumanSet.from_occupancy(s.rec.msg, cfg.base_pose()).worst_case()
             trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
-    failures += unset_humans(roster, streams, now, now_mono, cfg)
+    failures += unset_humans(roster, streams, now, now_mono, cfg) + blind_views(roster, now, now_mono, cfg)
     summary: dict[str, Any] = dict(data_age_s=max(ages) if ages else None,
                                    data_stamp=min((t.data_stamp for t in trusted), default=0.0))
     if not trusted and not failures:

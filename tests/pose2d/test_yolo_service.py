@@ -1,7 +1,8 @@
 """The pose2d service with the real image backend (YOLO26-pose) as a process on a real router: camera
 frame pairs in, one Roster per processed pair out (source 'yolo'), so a shield can tell that the cameras
 saw an empty cell. A random-weight model at default initialisation detects nobody in these images, which
-is the empty-cell case; detection quality needs real weights (docs/pose2d.md).
+is the empty-cell case; detection quality needs real weights (docs/pose2d.md). A dark or frozen view is
+named in the roster as blind (view_health.py): no detection there is no empty cell.
 
 Needs the optional extra (requirements-yolo.txt; ``make test`` runs it in ``.venv-yolo``); skipped
 otherwise."""
@@ -13,6 +14,7 @@ import sys
 import threading
 import time
 
+import cv2
 import numpy as np
 
 from tests.pose2d.yolo_env import require_ultralytics
@@ -53,19 +55,30 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
          "--weights", str(ckpt), "--device", "cpu", "--imgsz", "160", "--cross-view", "fixed"],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     rng = np.random.default_rng(0)
-    sent = 0
+    # a scene with structure (smooth blobs) and a sensor's noise, so consecutive frames differ
+    scene = cv2.resize(rng.uniform(40, 220, (6, 8, 3)), (W, H), interpolation=cv2.INTER_CUBIC)
+    frozen = None
+    sent, sent_in = 0, {}  # capture stamp -> (phase, index of the frame within its phase)
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and proc.poll() is None:
+            with lock:
+                n = len(rosters)
+            phase = "seeing" if n < 20 else "dark" if n < 30 else "frozen" if n < 40 else "done"
+            if phase == "done":
+                break
             stamp = time.time()
+            sent_in[stamp] = (phase, sum(p == phase for p, _ in sent_in.values()))
             for c in cams:
-                img = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+                img = np.clip(scene + 2.0 * rng.standard_normal(scene.shape), 0, 255).astype(np.uint8)
+                if phase == "dark" and c == cams[0]:
+                    img = np.clip(6 + 2.0 * rng.standard_normal(scene.shape), 0, 255).astype(np.uint8)
+                if phase == "frozen" and c == cams[1]:
+                    frozen = img if frozen is None else frozen  # the driver hands out the same buffer
+                    img = frozen
                 pubs[c].put(encode(Frame(seq=sent, stamp=stamp, cam=c, width=W, height=H, encoding="bgr8",
                                          data=img.tobytes(), source="file")))
             sent += 1
-            with lock:
-                if len(rosters) >= 20:
-                    break
             time.sleep(0.1)
     finally:
         proc.terminate()
@@ -75,8 +88,15 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
         queryable.undeclare()
         for p in pubs.values():
             p.undeclare()
-    assert len(rosters) >= 20, err[-3000:]
+    assert len(rosters) >= 40, err[-3000:]
     assert all(r.source == "yolo" for r in rosters)
     assert all(r.humans == [] and r.unaccounted == 0 for r in rosters) and not poses  # nobody detected
     assert [r.seq for r in rosters] == list(range(rosters[0].seq, rosters[0].seq + len(rosters)))
     assert len({r.stamp for r in rosters}) == len(rosters)  # one per pair, each a capture stamp
+    # a blind view is named in the roster (so no shield calls the cell empty): dark cam0, then frozen cam1
+    expected = {"seeing": {}, "dark": {cams[0]: "low_contrast"}, "frozen": {cams[1]: "frozen"}}
+    for r in rosters:
+        phase, k = sent_in[r.stamp]
+        want = {} if phase == "frozen" and k < 2 else expected[phase]  # frozen from the third copy on
+        assert r.blind_views == want, (phase, k, r.blind_views)
+    assert {sent_in[r.stamp][0] for r in rosters} == set(expected)

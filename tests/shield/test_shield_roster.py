@@ -27,9 +27,10 @@ MONO = 100.0
 
 
 def roster(age: float = 0.02, humans=(), unaccounted: int = 0, rx_ago: float = 0.01,
-           reject_ago: float | None = None) -> RosterState:
+           reject_ago: float | None = None, blind: dict[str, str] | None = None) -> RosterState:
     now = time.time()
-    msg = Roster(seq=1, stamp=now - age, humans=list(humans), unaccounted=unaccounted, source="test")
+    msg = Roster(seq=1, stamp=now - age, humans=list(humans), unaccounted=unaccounted, source="test",
+                 blind_views=blind or {})
     return RosterState(Received(keys.OCCUPANCY_ROSTER, msg, now, MONO - rx_ago),
                        None if reject_ago is None else MONO - reject_ago)
 
@@ -57,11 +58,12 @@ def test_fresh_empty_roster_lets_the_robot_run_at_full_speed():
     ("no roster for longer than the watchdog", roster(rx_ago=CFG.watchdog_s + 0.01), True),
     ("newest roster rejected", roster(reject_ago=0.0), True),
     ("producer lost", roster(), False),
+    ("a camera that cannot see", roster(blind={"cam1": "low_contrast"}), True),
 ])
 def test_anything_short_of_a_fresh_empty_roster_stops(why, r, alive):
     v1, v2, res = both([], r, alive)
     assert v1.state == v2.state == "STOP", why
-    expected = ("no_data", "producer_lost", "unset")  # unset: the roster names h3, who has no occupancy
+    expected = ("no_data", "producer_lost", "unset", "blind_view")  # unset: the roster names h3, who has no occupancy
     assert v1.reason in expected and v2.reason in expected, why
 
 
@@ -73,6 +75,20 @@ def test_an_empty_roster_never_overrides_an_occupancy():
     rejected = stream(None, t_rx_mono=0.0, reject_mono=MONO - 0.01)  # garbage on a person's key just now
     v1, v2, _ = both([rejected], roster())
     assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "rejected"
+
+
+def test_a_blind_camera_stops_the_robot_whoever_else_is_clear():
+    """Someone only the blind view would show may stand in the cell: the clear sets of the people the other
+    view still sees do not run the robot; once the roster has no blind view, they do again."""
+    now = time.time()
+    far = stream(person_occupancy(3.0, stamp=now - 0.03), t_rx_mono=MONO - 0.01)
+    v1, v2, _ = both([far], roster(humans=["h0"]))
+    assert v1.state == "CONTINUE" and v2.state == "CONTINUE"  # the control: the person is far away
+    v1, v2, res = both([far], roster(humans=["h0"], blind={"cam0": "frozen"}))
+    assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "blind_view"
+    assert "cam0 (frozen)" in v2.detail and res is None  # braking on the last verified plan
+    stale = roster(humans=["h0"], blind={"cam0": "frozen"}, rx_ago=CFG.watchdog_s + 0.01)
+    assert both([far], stale)[1].reason != "blind_view"  # an untrusted roster says nothing, blind or not
 
 
 def test_roster_inbox_keeps_the_newest_and_its_rejections():
