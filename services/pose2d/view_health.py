@@ -60,3 +60,31 @@ def contrast(image: np.ndarray) -> float:
     """Grey-level standard deviation of the image averaged down to :data:`THUMBNAIL` (structure, not noise)."""
     grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
     return float(cv2.resize(grey, THUMBNAIL, interpolation=cv2.INTER_AREA).std())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.pose2d.view_health IMAGE...``: each image's contrast beside the threshold, so an
+    integrator can check ``view_min_contrast`` on frames of their own cell in its dimmest working light.
+    Exit status 1 when any image would be blind."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("images", nargs="+", help="image files (any format OpenCV reads)")
+    ap.add_argument("--min-contrast", type=float, default=ViewHealth.min_contrast,
+                    help="pose2d's view_min_contrast (default %(default)s)")
+    args = ap.parse_args(argv)
+    blind = 0
+    for path in args.images:
+        img = cv2.imread(path, cv2.IMREAD_COLOR)
+        if img is None:
+            ap.error(f"{path}: not an image OpenCV can read")
+        c = contrast(img)
+        ok = c >= args.min_contrast
+        blind += not ok
+        print(f"{path}: contrast {c:.2f} ({'sees' if ok else 'BLIND: low_contrast'} at {args.min_contrast:g}; "
+              f"{img.shape[1]}x{img.shape[0]})")
+    return 1 if blind else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
