@@ -9,7 +9,7 @@ bounded and old images never become poses. Each view's image is checked before d
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import cv2
@@ -40,9 +40,21 @@ def frame_image(frame: Frame) -> np.ndarray:
     return img
 
 
-def stereo_input(pair: Sequence[Frame], cams: tuple[str, ...], health: ViewHealth) -> StereoInput:
+class SizeMismatch(ValueError):
+    """A frame whose size is not its camera's calibrated one: its pixels do not belong to that camera model."""
+
+
+def stereo_input(pair: Sequence[Frame], cams: tuple[str, ...], health: ViewHealth,
+                 sizes: Mapping[str, tuple[int, int]] | None = None) -> StereoInput:
     """The stereo tick of one frame pair: decoded images, and the views whose image cannot show a person
-    (``blind``); ValueError when a frame does not decode."""
+    (``blind``). ValueError when a frame does not decode; SizeMismatch when its width x height is not the
+    calibrated ``sizes[cam]`` (a camera reconfigured after calibration: its intrinsics no longer hold, so
+    triangulating its pixels would put people in the wrong place)."""
+    for f in pair:
+        want = (sizes or {}).get(f.cam)
+        if want is not None and (f.width, f.height) != want:
+            raise SizeMismatch(f"{f.cam} seq={f.seq} is {f.width}x{f.height}, calibrated for {want[0]}x{want[1]}: "
+                               "recalibrate, or set the camera back to its calibrated resolution")
     images = {f.cam: frame_image(f) for f in pair}
     checks = {f.cam: health.check(f.cam, images[f.cam], f.source) for f in pair}
     return StereoInput(stamp=pair[0].stamp, seq=pair[0].seq, cams=cams, images=images,
@@ -53,6 +65,7 @@ def run_images(ctx: ServiceContext[Pose2DSettings], node: "Pose2DNode") -> None:
     s, log = ctx.settings, ctx.log
     cams = node.estimator.cams
     health = ViewHealth(s.view_min_contrast, s.view_frozen_frames)
+    sizes = {c.cam: (c.width, c.height) for c in (node.estimator.cam1, node.estimator.cam2)}
     pairer = StereoPairer(cams, ctx.counters)
     inbox = Inbox(ctx.session, keys.ALL_FRAMES, Frame, ctx.counters, max_age_s=s.stale_s, queue=FRAME_QUEUE,
                   name="frame", logger=log)
@@ -67,9 +80,10 @@ def run_images(ctx: ServiceContext[Pose2DSettings], node: "Pose2DNode") -> None:
                         ctx.counters.inc("pairs.stale_skipped")
                     else:
                         try:
-                            tick = stereo_input(pair, cams, health)
-                        except ValueError as exc:
-                            ctx.counters.reject("decode", keys.camera_frame(pair[0].cam), str(exc), log)
+                            tick = stereo_input(pair, cams, health, sizes)
+                        except ValueError as exc:  # no tick, so no roster: the shield stops on silence
+                            ctx.counters.reject("shape" if isinstance(exc, SizeMismatch) else "decode",
+                                                keys.camera_frame(pair[0].cam), str(exc), log)
                         else:
                             node.on_tick(tick)
             if time.monotonic() - last_log >= s.log_every_s:

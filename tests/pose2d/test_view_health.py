@@ -94,6 +94,16 @@ def test_stereo_input_names_the_blind_views_of_a_frame_pair(encoding):
     assert dark.blind == {"cam0": "low_contrast"} and set(dark.images) == set(cams)
 
 
+def test_a_frame_of_another_size_than_calibrated_is_refused():
+    from services.pose2d.image_loop import SizeMismatch
+
+    pair = [frame("cam0", 0, cell_image(1)), frame("cam1", 0, cell_image(2))]
+    sizes = {"cam0": (W, H), "cam1": (W, H)}
+    assert stereo_input(pair, ("cam0", "cam1"), ViewHealth(), sizes).blind == {}
+    with pytest.raises(SizeMismatch, match=r"cam1 seq=0 is 640x480, calibrated for 1280x720"):
+        stereo_input(pair, ("cam0", "cam1"), ViewHealth(), {**sizes, "cam1": (1280, 720)})
+
+
 def test_a_blind_view_drops_its_detections_and_the_roster_names_it(client_factory, caplog):
     """The real pose2d node (simulated detector, real session): with cam 'left' blind the person both views
     see becomes a one-view person (kept on their ray, OOD), and the tick's roster lists the blind view."""

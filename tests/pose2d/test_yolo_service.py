@@ -2,7 +2,8 @@
 frame pairs in, one Roster per processed pair out (source 'yolo'), so a shield can tell that the cameras
 saw an empty cell. A random-weight model at default initialisation detects nobody in these images, which
 is the empty-cell case; detection quality needs real weights (docs/pose2d.md). A dark or frozen view is
-named in the roster as blind (view_health.py): no detection there is no empty cell.
+named in the roster as blind (view_health.py): no detection there is no empty cell. A frame of another size
+than its camera's calibration is refused (no tick, so no roster: the shield stops on silence).
 
 Needs the optional extra (requirements-yolo.txt; ``make test`` runs it in ``.venv-yolo``); skipped
 otherwise."""
@@ -64,8 +65,8 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
         while time.monotonic() < deadline and proc.poll() is None:
             with lock:
                 n = len(rosters)
-            phase = "seeing" if n < 20 else "dark" if n < 30 else "frozen" if n < 40 else "done"
-            if phase == "done":
+            phase = "seeing" if n < 20 else "dark" if n < 30 else "frozen" if n < 40 else "resized"
+            if phase == "resized" and sum(p == phase for p, _ in sent_in.values()) >= 10:
                 break
             stamp = time.time()
             sent_in[stamp] = (phase, sum(p == phase for p, _ in sent_in.values()))
@@ -76,10 +77,13 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
                 if phase == "frozen" and c == cams[1]:
                     frozen = img if frozen is None else frozen  # the driver hands out the same buffer
                     img = frozen
-                pubs[c].put(encode(Frame(seq=sent, stamp=stamp, cam=c, width=W, height=H, encoding="bgr8",
-                                         data=img.tobytes(), source="file")))
+                if phase == "resized" and c == cams[1]:  # reconfigured after calibration: not its camera model
+                    img = cv2.resize(img, (2 * W, 2 * H))
+                pubs[c].put(encode(Frame(seq=sent, stamp=stamp, cam=c, width=img.shape[1], height=img.shape[0],
+                                         encoding="bgr8", data=img.tobytes(), source="file")))
             sent += 1
             time.sleep(0.1)
+        time.sleep(1.0)  # whatever the service makes of the last frames arrives
     finally:
         proc.terminate()
         _, err = proc.communicate(timeout=20)
@@ -99,4 +103,5 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
         phase, k = sent_in[r.stamp]
         want = {} if phase == "frozen" and k < 2 else expected[phase]  # frozen from the third copy on
         assert r.blind_views == want, (phase, k, r.blind_views)
-    assert {sent_in[r.stamp][0] for r in rosters} == set(expected)
+    assert {sent_in[r.stamp][0] for r in rosters} == set(expected)  # and no roster from a resized pair
+    assert "rejected shape" in err and f"calibrated for {W}x{H}" in err, err[-3000:]
