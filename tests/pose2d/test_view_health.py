@@ -1,5 +1,6 @@
 """A view whose image cannot show a person (covered, dark, glare, frozen) is blind: its detections are not
-used and the roster names it, so no shield takes "nobody detected" for an empty cell."""
+used and the roster names it, so no shield takes "nobody detected" for an empty cell. Also the image loop's
+other input checks: a frame of another size than calibrated, or on another camera's key, is refused."""
 from __future__ import annotations
 
 import logging
@@ -102,6 +103,15 @@ def test_a_frame_of_another_size_than_calibrated_is_refused():
     assert stereo_input(pair, ("cam0", "cam1"), ViewHealth(), sizes).blind == {}
     with pytest.raises(SizeMismatch, match=r"cam1 seq=0 is 640x480, calibrated for 1280x720"):
         stereo_input(pair, ("cam0", "cam1"), ViewHealth(), {**sizes, "cam1": (1280, 720)})
+
+
+def test_a_frame_on_another_cameras_key_is_not_that_camera():
+    from services.pose2d.image_loop import from_its_camera
+    from shared.inbox import Received
+
+    f = frame("cam1", 0, cell_image(1))
+    assert from_its_camera(Received(keys.camera_frame("cam1"), f, time.time(), time.monotonic()))
+    assert not from_its_camera(Received(keys.camera_frame("cam0"), f, time.time(), time.monotonic()))
 
 
 def test_a_blind_view_drops_its_detections_and_the_roster_names_it(client_factory, caplog):
