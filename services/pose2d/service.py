@@ -34,6 +34,7 @@ from shared.zenoh_session import safety_publisher
 # Enough to ride out a scheduling hiccup of a few frames at 25 Hz without growing latency unboundedly.
 INPUT_QUEUE = 8
 ERROR_LOG_EVERY_S = 5.0
+VIEW_LINES_PER_WINDOW = 4  # blind / sees-again lines per camera per ERROR_LOG_EVERY_S
 
 
 def fetch_calibration(session: zenoh.Session, settings: Pose2DSettings, stop: threading.Event,
@@ -125,6 +126,8 @@ class Pose2DNode:
         self._pub_roster = safety_publisher(session, keys.pose_roster(instance)) if self.multi else None
         self._roster_seq = 0
         self._blind: dict[str, str] = {}  # the last tick's blind views (logged when that changes)
+        self._view_lines: dict[str, list[float]] = {}  # cam -> monotonic times of its recent blind/sees lines
+        self._unlogged: dict[str, int] = {}  # cam -> changes not logged since its last line
         self._last_error_log = -1e9
         log.info("triangulating from cameras %s", list(self.estimator.cams))
 
@@ -178,17 +181,30 @@ class Pose2DNode:
 
     def _seen(self, tick: StereoInput, dets: dict[str, list[Detection2D]]) -> dict[str, list[Detection2D]]:
         """The detections of the views that can see: a blind view's are dropped (a frozen image shows the
-        past; view_health.py), and a view turning blind or seeing again is logged once."""
+        past; view_health.py). A view turning blind or seeing again is logged, up to
+        :data:`VIEW_LINES_PER_WINDOW` lines per camera in ERROR_LOG_EVERY_S (a view flickering round the
+        threshold must not flood the log; the next line says how many changes went unlogged, and the
+        counters ``view.blind.<reason>`` count every blind tick)."""
+        now = time.monotonic()
         for cam in sorted(set(tick.blind) | set(self._blind)):
             why = tick.blind.get(cam, "")
             if why:
                 self.counters.inc(f"view.blind.{why}")
-            if why != self._blind.get(cam, ""):
-                if why:
-                    self.log.warning("camera %s is blind (%s) from seq=%d: its detections are dropped and the "
-                                     "shield stops until it sees again", cam, why, tick.seq)
-                else:
-                    self.log.info("camera %s sees again at seq=%d", cam, tick.seq)
+            if why == self._blind.get(cam, ""):
+                continue
+            recent = [t for t in self._view_lines.get(cam, []) if now - t < ERROR_LOG_EVERY_S]
+            if len(recent) >= VIEW_LINES_PER_WINDOW:
+                self._view_lines[cam] = recent
+                self._unlogged[cam] = self._unlogged.get(cam, 0) + 1
+                continue
+            self._view_lines[cam] = recent + [now]
+            n = self._unlogged.pop(cam, 0)
+            more = f" ({n} changes since the last line went unlogged)" if n else ""
+            if why:
+                self.log.warning("camera %s is blind (%s) from seq=%d: its detections are dropped and the shield "
+                                 "stops until it sees again%s", cam, why, tick.seq, more)
+            else:
+                self.log.info("camera %s sees again at seq=%d%s", cam, tick.seq, more)
         self._blind = dict(tick.blind)
         return {c: ([] if c in tick.blind else d) for c, d in dets.items()}
 

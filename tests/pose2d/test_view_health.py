@@ -168,3 +168,23 @@ def test_the_contrast_cli_reports_each_image_and_fails_on_a_blind_one(tmp_path, 
     assert main([str(tmp_path / "cell.png"), str(tmp_path / "dark.png")]) == 1
     out = capsys.readouterr().out
     assert "dark.png: contrast" in out and "BLIND: low_contrast" in out and out.count("sees at 2.5") == 2
+
+
+def test_a_flickering_view_does_not_flood_the_log(client_factory, caplog):
+    from services.pose2d.service import VIEW_LINES_PER_WINDOW
+
+    calib = rig()
+    node = Pose2DNode(client_factory(), Pose2DSettings(ood_rate=0.0, cross_view="fixed"), calib, Counters(),
+                      logging.getLogger("test.pose2d.flicker"), "flicker")
+    t0 = time.time()
+    try:
+        with caplog.at_level(logging.INFO, "test.pose2d.flicker"):
+            for k in range(40):  # blind every other capture
+                tr = sim_truth(calib, STANDING, k, stamp=t0 + 0.04 * k)
+                node.on_tick(StereoInput(stamp=tr.stamp, seq=k, cams=node.estimator.cams, truths=(tr,),
+                                         blind={"left": "low_contrast"} if k % 2 else {}))
+    finally:
+        node.close()
+    lines = [r.getMessage() for r in caplog.records if "camera left" in r.getMessage()]
+    assert len(lines) == VIEW_LINES_PER_WINDOW and node.counters.get("view.blind.low_contrast") == 20
+    assert node._unlogged["left"] == 39 - VIEW_LINES_PER_WINDOW  # said on the next line that is due
