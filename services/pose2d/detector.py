@@ -1,8 +1,8 @@
 """The 2D detector interface (notes §3.5): one call per stereo tick, per view a list of people.
 
 Backends: :class:`services.pose2d.simulated_detector.SimulatedDetector` (simulator ground truth,
-never pixels) now; a YOLO26-pose backend (images only, per-joint sigma from the RLE head) plugs in
-through :class:`ImageDetector` later (issue 6). Pixels are those of the original, distorted image;
+never pixels) and :class:`services.pose2d.yolo_detector.YoloPoseDetector` (images only, per-joint sigma
+from the RLE head), an :class:`ImageDetector`. Pixels are those of the original, distorted image;
 undistortion belongs to triangulation.
 """
 from __future__ import annotations
