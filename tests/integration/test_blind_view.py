@@ -12,11 +12,9 @@ import numpy as np
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Roster, ShieldStatus
-from tests.integration.procs import MOTION_ISO, start, stop, valid_pose
+from tests.integration.procs import MOTION_ISO, play_phases, start, stop, valid_pose
 
-STARTUP_S = 40.0
 FAR = np.linspace([3.0, 0.0, 0.1], [3.3, 0.3, 1.7], 13)  # 3 m from the robot base (world origin)
-NEXT = {"seeing": "blind", "blind": "again", "again": "done"}
 
 
 def test_a_blind_camera_stops_the_robot_until_it_sees_again(router_endpoint, client_factory):
@@ -33,27 +31,18 @@ def test_a_blind_camera_stops_the_robot_until_it_sees_again(router_endpoint, cli
     pub = session.declare_publisher(keys.pose3d("a"))
     pub_roster = session.declare_publisher(keys.pose_roster("p1"))
     procs = [start("services.motion", router_endpoint, *MOTION_ISO), start("services.shield", router_endpoint)]
-    t_phase = {}
+
+    def running() -> bool:
+        with lock:
+            return any(s.state == "CONTINUE" for ph, _, s in status if ph == "seeing")
+
+    def tick(ph: str, seq: int, stamp: float) -> None:
+        pub.put(encode(valid_pose("a", seq, stamp, FAR)))
+        pub_roster.put(encode(Roster(seq=seq, stamp=stamp, humans=["a"], unaccounted=0, source="test",
+                                     blind_views={"cam1": "frozen"} if ph == "blind" else {})))
+
     try:
-        seq, t_next = 0, None
-        deadline = time.monotonic() + STARTUP_S
-        while time.monotonic() < deadline and all(p.poll() is None for p in procs):
-            now, stamp = time.monotonic(), time.time()
-            with lock:
-                running = any(s.state == "CONTINUE" for ph, _, s in status if ph == "seeing")
-            if phase[0] == "seeing" and running and t_next is None:
-                t_next = now + 1.0
-            elif t_next is not None and now >= t_next:
-                phase[0] = NEXT[phase[0]]
-                if phase[0] == "done":
-                    break
-                t_phase[phase[0]], t_next = now, now + 2.0
-            blind = {"cam1": "frozen"} if phase[0] == "blind" else {}
-            pub.put(encode(valid_pose("a", seq, stamp, FAR)))
-            pub_roster.put(encode(Roster(seq=seq, stamp=stamp, humans=["a"], unaccounted=0, source="test",
-                                         blind_views=blind)))
-            seq += 1
-            time.sleep(0.04)
+        t_phase = play_phases(procs, phase, ("seeing", "blind", "again", "done"), running, tick)
         alive = [p.poll() is None for p in procs]
     finally:
         errs = stop(procs, sub, pub_roster, pub)

@@ -6,16 +6,14 @@ relayed roster names b, so the shield stops (reason ``unset``) until b's sets ar
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import Roster, ShieldStatus
-from tests.integration.procs import MOTION_ISO, start, stop, valid_pose
+from tests.integration.procs import MOTION_ISO, play_phases, start, stop, valid_pose
 
-STARTUP_S = 40.0
 FAR = np.linspace([3.0, 0.0, 0.1], [3.3, 0.3, 1.7], 13)  # 3 m from the robot base (world origin)
 STALE_S = 1.0  # older than motion's max_pose_age_s: rejected on arrival
 
@@ -37,27 +35,19 @@ def test_a_listed_person_without_sets_stops_the_robot(router_endpoint, client_fa
         start("services.motion", router_endpoint, *MOTION_ISO),
         start("services.shield", router_endpoint),
     ]
+    def running() -> bool:
+        with lock:
+            return any(s.state == "CONTINUE" for ph, s in status if ph == "a_only")
+
+    def tick(ph: str, seq: int, stamp: float) -> None:
+        humans = ["a"] if ph == "a_only" else ["a", "b"]
+        pubs["a"].put(encode(valid_pose("a", seq, stamp, FAR)))
+        if "b" in humans:
+            pubs["b"].put(encode(valid_pose("b", seq, stamp - STALE_S, FAR)))
+        pub_roster.put(encode(Roster(seq=seq, stamp=stamp, humans=humans, unaccounted=0, source="test")))
+
     try:
-        seq, t_next = 0, None
-        deadline = time.monotonic() + STARTUP_S
-        while time.monotonic() < deadline and all(p.poll() is None for p in procs):
-            now, stamp = time.monotonic(), time.time()
-            with lock:
-                running = any(s.state == "CONTINUE" for ph, s in status if ph == "a_only")
-            if phase[0] == "a_only" and running and t_next is None:
-                t_next = now + 1.0
-            elif t_next is not None and now >= t_next:
-                phase[0] = {"a_only": "b_unset", "b_unset": "done"}[phase[0]]
-                if phase[0] == "done":
-                    break
-                t_next = now + 2.0
-            humans = ["a"] if phase[0] == "a_only" else ["a", "b"]
-            pubs["a"].put(encode(valid_pose("a", seq, stamp, FAR)))
-            if "b" in humans:
-                pubs["b"].put(encode(valid_pose("b", seq, stamp - STALE_S, FAR)))
-            pub_roster.put(encode(Roster(seq=seq, stamp=stamp, humans=humans, unaccounted=0, source="test")))
-            seq += 1
-            time.sleep(0.04)
+        play_phases(procs, phase, ("a_only", "b_unset", "done"), running, tick)
         alive = [p.poll() is None for p in procs]
     finally:
         errs = stop(procs, sub, pub_roster, *pubs.values())
