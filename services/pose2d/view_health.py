@@ -20,6 +20,7 @@ Two checks per view and capture, both cheap (~0.3 ms at 640x480):
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import cv2
@@ -27,6 +28,7 @@ import numpy as np
 
 THUMBNAIL = (20, 15)  # (width, height) of the averaged grey image the contrast is measured on
 SIMULATED_SOURCE = "simulated"
+log = logging.getLogger("view_health")
 
 
 @dataclass
@@ -73,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-contrast", type=float, default=ViewHealth.min_contrast,
                     help="pose2d's view_min_contrast (default %(default)s)")
     args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     blind = 0
     for path in args.images:
         img = cv2.imread(path, cv2.IMREAD_COLOR)
@@ -81,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         c = contrast(img)
         ok = c >= args.min_contrast
         blind += not ok
-        print(f"{path}: contrast {c:.2f} ({'sees' if ok else 'BLIND: low_contrast'} at {args.min_contrast:g}; "
-              f"{img.shape[1]}x{img.shape[0]})")
+        log.log(logging.INFO if ok else logging.WARNING, "%s: contrast %.2f (%s at %g; %dx%d)", path, c,
+                "sees" if ok else "BLIND: low_contrast", args.min_contrast, img.shape[1], img.shape[0])
     return 1 if blind else 0
 
 

@@ -159,14 +159,15 @@ def test_a_blind_view_drops_its_detections_and_the_roster_names_it(client_factor
     assert sum("is blind (frozen)" in m for m in logs) == 1 and sum("sees again at seq=3" in m for m in logs) == 1
 
 
-def test_the_contrast_cli_reports_each_image_and_fails_on_a_blind_one(tmp_path, capsys):
+def test_the_contrast_cli_reports_each_image_and_fails_on_a_blind_one(tmp_path, caplog):
     from services.pose2d.view_health import main
 
     cv2.imwrite(str(tmp_path / "cell.png"), cell_image())
     cv2.imwrite(str(tmp_path / "dark.png"), noise(8, 2))
-    assert main([str(tmp_path / "cell.png")]) == 0
-    assert main([str(tmp_path / "cell.png"), str(tmp_path / "dark.png")]) == 1
-    out = capsys.readouterr().out
+    with caplog.at_level(logging.INFO, "view_health"):
+        assert main([str(tmp_path / "cell.png")]) == 0
+        assert main([str(tmp_path / "cell.png"), str(tmp_path / "dark.png")]) == 1
+    out = "\n".join(r.getMessage() for r in caplog.records)
     assert "dark.png: contrast" in out and "BLIND: low_contrast" in out and out.count("sees at 2.5") == 2
 
 
