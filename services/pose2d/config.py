@@ -58,6 +58,12 @@ class Pose2DSettings(BaseSettings):
                                      "dark, glare); 0: no check")
     view_frozen_frames: int = Field(3, ge=0, description="a view whose image is byte-identical this many captures in "
                                     "a row is blind ('frozen'; simulated frames exempt); 0: no check, 1 is refused")
+    view_reference_dir: str = Field("", description="directory of reference images <cam>.png (the empty cell "
+                                    "in working light; python -m services.pose2d.view_health --save-frames DIR): a "
+                                    "view that lost the structure of more than view_max_occluded of it is blind "
+                                    "('occluded'); empty: no check")
+    view_max_occluded: float = Field(0.3, ge=0, le=1, description="share of a reference's structured blocks a "
+                                     "view may lose before it counts as occluded")
     # ---- several people (association across views, tracking across frames)
     multi_person: bool = Field(True, description="associate and track several people (ids prefix+n); off: "
                                "the best person per view, published under the simulator's human id")

@@ -8,6 +8,7 @@ bounded and old images never become poses. Each view's image is checked before d
 (view_health.py): a covered, dark or frozen view is blind for that tick."""
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
@@ -18,7 +19,7 @@ import numpy as np
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import StereoInput
 from services.pose2d.pairing import StereoPairer
-from services.pose2d.view_health import ViewHealth
+from services.pose2d.view_health import ViewHealth, load_references
 from shared import keys
 from shared.inbox import Inbox, Received
 from shared.messages import Frame
@@ -67,11 +68,24 @@ def stereo_input(pair: Sequence[Frame], cams: tuple[str, ...], health: ViewHealt
                        blind={c: why for c, why in checks.items() if why})
 
 
-def run_images(ctx: ServiceContext[Pose2DSettings], node: "Pose2DNode") -> None:
+def calibrated_sizes(node: "Pose2DNode") -> dict[str, tuple[int, int]]:
+    return {c.cam: (c.width, c.height) for c in (node.estimator.cam1, node.estimator.cam2)}
+
+
+def make_view_health(s: Pose2DSettings, node: "Pose2DNode", log: logging.Logger) -> ViewHealth:
+    """The image checks of the settings; ValueError for an unusable reference image (before the service is
+    ready: a misconfigured occlusion check must not start half-working)."""
+    refs = load_references(s.view_reference_dir, calibrated_sizes(node)) if s.view_reference_dir else {}
+    if refs:
+        log.info("occlusion check against the reference images in %s (at most %.0f %% of their structure lost)",
+                 s.view_reference_dir, 100 * s.view_max_occluded)
+    return ViewHealth(s.view_min_contrast, s.view_frozen_frames, refs, s.view_max_occluded)
+
+
+def run_images(ctx: ServiceContext[Pose2DSettings], node: "Pose2DNode", health: ViewHealth) -> None:
     s, log = ctx.settings, ctx.log
     cams = node.estimator.cams
-    health = ViewHealth(s.view_min_contrast, s.view_frozen_frames)
-    sizes = {c.cam: (c.width, c.height) for c in (node.estimator.cam1, node.estimator.cam2)}
+    sizes = calibrated_sizes(node)
     pairer = StereoPairer(cams, ctx.counters)
     inbox = Inbox(ctx.session, keys.ALL_FRAMES, Frame, ctx.counters, max_age_s=s.stale_s, queue=FRAME_QUEUE,
                   name="frame", logger=log)

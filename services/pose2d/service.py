@@ -240,12 +240,14 @@ def run(ctx: ServiceContext[Pose2DSettings]) -> None:
     if calib is None:
         return
     node = Pose2DNode(ctx.session, s, calib, ctx.counters, log, ctx.instance)
-    ctx.ready()
     if s.backend != "sim":
-        from services.pose2d.image_loop import run_images  # image backends: frames paired by seq
+        from services.pose2d.image_loop import make_view_health, run_images  # image backends: frames paired by seq
 
-        run_images(ctx, node)
+        health = make_view_health(s, node, log)
+        ctx.ready()
+        run_images(ctx, node, health)
         return
+    ctx.ready()
     inbox = Inbox(ctx.session, keys.ALL_SIM_TRUTH, SimTruth, ctx.counters, max_age_s=s.stale_s,
                   queue=INPUT_QUEUE, name="truth", logger=log)
     grouper = TruthGrouper(ctx.counters, s.group_wait_s)

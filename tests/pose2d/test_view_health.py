@@ -17,9 +17,9 @@ from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import StereoInput
 from services.pose2d.image_loop import stereo_input
 from services.pose2d.service import Pose2DNode
-from services.pose2d.view_health import ViewHealth, contrast
+from services.pose2d.view_health import ViewHealth, contrast, load_references, occluded_share, structure
 from shared import keys
-from shared.codec import decode
+from shared.codec import decode, encode
 from shared.messages import Frame, Roster
 from shared.metrics import Counters
 from tests.pose2d.rig import STANDING, rig, sim_truth
@@ -71,6 +71,45 @@ def test_simulated_frames_may_repeat_but_may_not_be_dark():
     img = CellRenderer(sim_rig(["cam0"], W, H)[0]).render([])  # the renderer draws noise-free
     assert [h.check("cam0", img, "simulated") for _ in range(5)] == [""] * 5
     assert h.check("cam0", np.zeros_like(img), "simulated") == "low_contrast"
+
+
+def covered(img: np.ndarray, x0: int, x1: int, y0: int = 0, y1: int = H) -> np.ndarray:
+    out = img.copy()
+    out[y0:y1, x0:x1] = 60  # tape, a hand, a box in front of the lens: uniform
+    return out
+
+
+def test_a_partly_covered_lens_keeps_its_contrast_but_not_the_references_structure():
+    ref_img = cell_image(20)
+    h = ViewHealth(min_contrast=0, references={"cam0": structure(ref_img)})  # the occlusion check alone
+    half = covered(cell_image(21), 0, W // 2)
+    assert contrast(half) > 2 * ViewHealth.min_contrast  # the contrast check passes it
+    assert h.check("cam0", half) == "occluded" and occluded_share(half, structure(ref_img)) > 0.4
+    assert ViewHealth().check("cam0", half) == ""  # without a reference: not checked
+    seen = {
+        "the empty cell again": cell_image(22),
+        "half the light": (cell_image(23) * 0.5).astype(np.uint8),  # (the bare floor's contrast check fails it)
+        "a person in front of the floor": CellRenderer(sim_rig(["cam0"], W, H)[0]).render([STANDING]),
+        "a small corner covered": covered(cell_image(24), 0, 160, 0, 120),
+    }
+    for what, img in seen.items():
+        assert h.check("cam0", img) == "", (what, occluded_share(img, h.references["cam0"]))
+
+
+def test_references_are_checked_at_start(tmp_path):
+    sizes = {"cam0": (W, H), "cam1": (W, H)}
+    cv2.imwrite(str(tmp_path / "cam0.png"), cell_image(30))
+    with pytest.raises(ValueError, match="cam1.png: missing"):
+        load_references(str(tmp_path), sizes)
+    cv2.imwrite(str(tmp_path / "cam1.png"), cv2.resize(cell_image(31), (320, 240)))
+    with pytest.raises(ValueError, match="is 320x240, camera cam1 is calibrated for 640x480"):
+        load_references(str(tmp_path), sizes)
+    cv2.imwrite(str(tmp_path / "cam1.png"), np.full((H, W, 3), 50, np.uint8))
+    with pytest.raises(ValueError, match="no structure"):
+        load_references(str(tmp_path), sizes)
+    cv2.imwrite(str(tmp_path / "cam1.png"), cell_image(32))
+    refs = load_references(str(tmp_path), sizes)
+    assert set(refs) == {"cam0", "cam1"} and refs["cam0"].shape == (15, 20)
 
 
 def test_frozen_frames_of_one_is_refused():
@@ -159,16 +198,52 @@ def test_a_blind_view_drops_its_detections_and_the_roster_names_it(client_factor
     assert sum("is blind (frozen)" in m for m in logs) == 1 and sum("sees again at seq=3" in m for m in logs) == 1
 
 
-def test_the_contrast_cli_reports_each_image_and_fails_on_a_blind_one(tmp_path, caplog):
+def test_the_cli_reports_each_image_and_fails_on_a_blind_one(tmp_path, caplog):
     from services.pose2d.view_health import main
 
     cv2.imwrite(str(tmp_path / "cell.png"), cell_image())
     cv2.imwrite(str(tmp_path / "dark.png"), noise(8, 2))
+    cv2.imwrite(str(tmp_path / "half.png"), covered(cell_image(1), 0, W // 2))
     with caplog.at_level(logging.INFO, "view_health"):
         assert main([str(tmp_path / "cell.png")]) == 0
         assert main([str(tmp_path / "cell.png"), str(tmp_path / "dark.png")]) == 1
-    out = "\n".join(r.getMessage() for r in caplog.records)
-    assert "dark.png: contrast" in out and "BLIND: low_contrast" in out and out.count("sees at 2.5") == 2
+        assert main([str(tmp_path / "half.png")]) == 0  # contrast alone
+        assert main([str(tmp_path / "half.png"), "--reference", str(tmp_path / "cell.png")]) == 1
+    out = [r.getMessage() for r in caplog.records]
+    assert sum("sees" in m for m in out) == 3 and sum("BLIND" in m for m in out) == 2
+    assert any("dark.png: contrast" in m and "BLIND" in m for m in out)
+    assert any("half.png" in m and "occluded 0." in m and "BLIND" in m for m in out)
+
+
+def test_the_cli_saves_one_reference_frame_per_camera_from_the_wire(router_endpoint, client_factory, tmp_path):
+    from services.pose2d.view_health import save_frames
+
+    session = client_factory()
+    pubs = {c: session.declare_publisher(keys.camera_frame(c)) for c in ("cam0", "cam1")}
+    images = {c: cell_image(40 + k) for k, c in enumerate(pubs)}
+    stop = threading.Event()
+
+    def publish() -> None:
+        k = 0
+        while not stop.is_set():
+            for c, pub in pubs.items():
+                pub.put(encode(frame(c, k, images[c], "bgr8")))
+            k += 1
+            time.sleep(0.05)
+
+    t = threading.Thread(target=publish, daemon=True)
+    t.start()
+    try:
+        saved = save_frames(str(tmp_path / "refs"), [router_endpoint], timeout_s=1.5)
+    finally:
+        stop.set()
+        t.join()
+        for pub in pubs.values():
+            pub.undeclare()
+    assert saved == ["cam0", "cam1"]
+    for c in saved:
+        assert np.array_equal(cv2.imread(str(tmp_path / "refs" / f"{c}.png")), images[c])  # PNG: lossless
+    assert set(load_references(str(tmp_path / "refs"), {"cam0": (W, H), "cam1": (W, H)})) == {"cam0", "cam1"}
 
 
 def test_a_flickering_view_does_not_flood_the_log(client_factory, caplog):
@@ -189,3 +264,22 @@ def test_a_flickering_view_does_not_flood_the_log(client_factory, caplog):
     lines = [r.getMessage() for r in caplog.records if "camera left" in r.getMessage()]
     assert len(lines) == VIEW_LINES_PER_WINDOW and node.counters.get("view.blind.low_contrast") == 20
     assert node._unlogged["left"] == 39 - VIEW_LINES_PER_WINDOW  # said on the next line that is due
+
+
+def test_the_service_refuses_an_unusable_reference_before_it_is_ready(client_factory, tmp_path):
+    from services.pose2d.image_loop import make_view_health
+
+    calib = rig()
+    node = Pose2DNode(client_factory(), Pose2DSettings(ood_rate=0.0, cross_view="fixed"), calib, Counters(),
+                      logging.getLogger("test.pose2d.refs"), "refs")
+    log = logging.getLogger("test.pose2d.refs")
+    try:
+        assert make_view_health(Pose2DSettings(), node, log).references == {}  # no directory: no check
+        with pytest.raises(ValueError, match="left.png: missing"):
+            make_view_health(Pose2DSettings(view_reference_dir=str(tmp_path)), node, log)
+        for c in calib.cameras:
+            cv2.imwrite(str(tmp_path / f"{c.cam}.png"), cv2.resize(cell_image(50), (c.width, c.height)))
+        health = make_view_health(Pose2DSettings(view_reference_dir=str(tmp_path), view_max_occluded=0.2), node, log)
+        assert set(health.references) == {"left", "right"} and health.max_occluded == 0.2
+    finally:
+        node.close()
