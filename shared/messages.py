@@ -243,9 +243,9 @@ class Roster(Stamped):
     pose2d's single-view guard off, a ray nobody explains). ``blind_views`` names the cameras whose image
     of that capture could not have shown a person (value: why, ``low_contrast`` for a covered lens, a dark
     room or glare, ``frozen`` for a camera repeating its last image, ``occluded`` for a partly covered lens
-against a reference image; services/pose2d/view_health.py): no
-    detection there says nothing about the cell. A cell is known to be clear only when ``humans`` is
-    empty, ``unaccounted`` is 0 and no view is blind."""
+    against a reference image; services/pose2d/view_health.py): no detection there says nothing about the
+    cell. A cell is known to be clear only when ``humans`` is empty, ``unaccounted`` is 0 and no view is
+    blind."""
 
     humans: list[str]
     unaccounted: int = Field(ge=0)

@@ -68,23 +68,30 @@ class ViewHealth:
         st.last = image
         if self.frozen_frames and source != SIMULATED_SOURCE and st.repeats >= self.frozen_frames - 1:
             return "frozen"
-        if self.min_contrast and contrast(image) < self.min_contrast:
+        grey = _grey(image)  # once for both checks
+        if self.min_contrast and contrast(grey) < self.min_contrast:
             return "low_contrast"
         ref = self.references.get(cam)
-        if ref is not None and occluded_share(image, ref) > self.max_occluded:
+        if ref is not None and occluded_share(grey, ref) > self.max_occluded:
             return "occluded"
         return ""
 
 
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
 def contrast(image: np.ndarray) -> float:
-    """Grey-level standard deviation of the image averaged down to :data:`THUMBNAIL` (structure, not noise)."""
-    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    """Grey-level standard deviation of the image (BGR or grey) averaged down to :data:`THUMBNAIL`
+    (structure, not noise)."""
+    grey = _grey(image)
     return float(cv2.resize(grey, THUMBNAIL, interpolation=cv2.INTER_AREA).std())
 
 
 def structure(image: np.ndarray) -> np.ndarray:
-    """[rows, cols] of :data:`BLOCKS`: the grey-level std inside each block of the 160x120 average of the image."""
-    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    """[rows, cols] of :data:`BLOCKS`: the grey-level std inside each block of the 160x120 average of the image
+    (BGR or grey)."""
+    grey = _grey(image)
     cols, rows = BLOCKS
     small = cv2.resize(grey, (8 * cols, 8 * rows), interpolation=cv2.INTER_AREA).astype(np.float32)
     return small.reshape(rows, 8, cols, 8).std(axis=(1, 3))

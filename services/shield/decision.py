@@ -9,8 +9,8 @@ clearance <= stop_distance -> STOP, <= slow_distance -> SLOW, else CONTINUE. OOD
 sound (ISO 13855 growth from the last valid pose) and are used, but never give CONTINUE. The cell's
 state is the worst over persons; a lost producer is STOP; no occupancy at all is STOP too, unless the
 producer's fresh roster says the cameras saw nobody (:func:`cell_empty`): then the robot may run at full
-speed. A person that fresh roster names without an occupancy here is STOP (:func:`unset_humans`), and
-so is a cell one of whose cameras that roster calls blind (:func:`blind_views`)."""
+speed. A person that fresh roster names without an occupancy here is STOP, and so is a cell one of whose
+cameras that roster calls blind (:func:`roster_verdicts`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -114,27 +114,31 @@ def cell_empty(roster: RosterState | None, now: float, now_mono: float, cfg: Shi
     return rec is not None and not rec.msg.humans and rec.msg.unaccounted == 0 and not rec.msg.blind_views
 
 
-def blind_views(roster: RosterState | None, now: float, now_mono: float, cfg: ShieldSettings) -> list[Verdict]:
-    """A STOP verdict when the trusted roster names a camera that could not see at that capture (covered,
-    dark, frozen: Roster.blind_views): the perception cannot vouch for the part of the cell only that view
-    covers, so neither an empty roster nor the other people's sets may run the robot."""
+def roster_verdicts(roster: RosterState | None, streams: list[StreamState], now: float, now_mono: float,
+                    cfg: ShieldSettings) -> list[Verdict]:
+    """The STOP verdicts the trusted roster adds to the people's own (none without one): every person it
+    names who has no occupancy here, and a camera it calls blind."""
     rec = trusted_roster(roster, now, now_mono, cfg)
-    if rec is None or not rec.msg.blind_views:
+    if rec is None:
+        return []
+    return unset_humans(rec, streams) + blind_views(rec)
+
+
+def blind_views(rec: Received[Roster]) -> list[Verdict]:
+    """A STOP verdict when the roster names a camera that could not see at that capture (covered, dark,
+    frozen, occluded: Roster.blind_views): the perception cannot vouch for the part of the cell only that
+    view covers, so neither an empty roster nor the other people's sets may run the robot."""
+    if not rec.msg.blind_views:
         return []
     views = ", ".join(f"{c} ({why})" for c, why in sorted(rec.msg.blind_views.items()))
     return [Verdict("STOP", "blind_view", f"camera {views} cannot see at {rec.msg.stamp:.3f}")]
 
 
-def unset_humans(roster: RosterState | None, streams: list[StreamState], now: float, now_mono: float,
-                 cfg: ShieldSettings) -> list[Verdict]:
-    """A STOP verdict for every person the trusted roster names who has no occupancy here (no key, or a
-    key that never carried a valid message): the perception reports them, so deciding on the others
-    alone would ignore someone in the cell (their sets were lost or rejected on the way). A person whose
-    key was deleted after the roster arrived has left since (the next roster omits them). Without a
-    trusted roster nothing is known about who is missing, and nothing is added."""
-    rec = trusted_roster(roster, now, now_mono, cfg)
-    if rec is None:
-        return []
+def unset_humans(rec: Received[Roster], streams: list[StreamState]) -> list[Verdict]:
+    """A STOP verdict for every person the roster names who has no occupancy here (no key, or a key that
+    never carried a valid message): the perception reports them, so deciding on the others alone would
+    ignore someone in the cell (their sets were lost or rejected on the way). A person whose key was
+    deleted after the roster arrived has left since (the next roster omits them)."""
     have = {s.human for s in streams if s.rec is not None}
     left = {s.human for s in streams if s.deleted_mono is not None and s.deleted_mono >= rec.t_rx_mono}
     return [Verdict("STOP", "unset", f"{h} is in the roster of {rec.msg.stamp:.3f} but has no occupancy", h)
@@ -171,7 +175,7 @@ def decide(streams: list[StreamState], now: float, now_mono: float, producer_ali
     """The cell's verdict (worst person; STOP without data or producer, CONTINUE for a cell the roster
     says is empty) and each person's verdict."""
     verdicts = [v for v in (assess_stream(s, now, now_mono, robot, cfg) for s in streams) if v is not None]
-    verdicts += unset_humans(roster, streams, now, now_mono, cfg) + blind_views(roster, now, now_mono, cfg)
+    verdicts += roster_verdicts(roster, streams, now, now_mono, cfg)
     clearances = [v.clearance_m for v in verdicts if v.clearance_m is not None]
     ages = [v.data_age_s for v in verdicts if v.data_age_s is not None]
     summary: dict[str, Any] = dict(clearance_m=min(clearances) if clearances else None,
@@ -223,7 +227,7 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
         if cfg.degraded_policy == "worst_case" and t.reason in WORST_CASE_REASONS and s.rec is not None:
             h = HumanSet.from_occupancy(s.rec.msg, cfg.base_pose()).worst_case()
             trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
-    failures += unset_humans(roster, streams, now, now_mono, cfg) + blind_views(roster, now, now_mono, cfg)
+    failures += roster_verdicts(roster, streams, now, now_mono, cfg)
     summary: dict[str, Any] = dict(data_age_s=max(ages) if ages else None,
                                    data_stamp=min((t.data_stamp for t in trusted), default=0.0))
     if not trusted and not failures:
