@@ -6,6 +6,7 @@ a plain msgpack value. See docs/wire.md.
 """
 from __future__ import annotations
 
+import math
 from typing import Any, TypeVar
 
 import msgpack
@@ -18,6 +19,7 @@ from shared.errors import WireError
 ALLOWED_DTYPES = frozenset({"<f4", "<f8", "|u1", "|i1", "<i4", "<i8", "<u2", "<u4", "|b1"})
 ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
 MAX_ARRAY_BYTES = 64 * 1024 * 1024
+MAX_ARRAY_NDIM = 8  # the contract's deepest array is 4-D ([K+1, J, 3, 3]); numpy itself stops at 64
 
 
 def encode_array(a: np.ndarray) -> dict[str, Any]:
@@ -35,18 +37,18 @@ def decode_array(m: Any) -> np.ndarray:
     if not isinstance(m, dict) or set(m) != ARRAY_KEYS:
         raise WireError("malformed", "array must be a map with keys dtype, shape, data")
     dtype, shape, data = m["dtype"], m["shape"], m["data"]
-    if dtype not in ALLOWED_DTYPES:
+    if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
         raise WireError("malformed", f"array dtype {dtype!r} not allowed")
-    if not isinstance(shape, (list, tuple)) or not all(
+    if not isinstance(shape, (list, tuple)) or len(shape) > MAX_ARRAY_NDIM or not all(
         isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape
     ):
         raise WireError("malformed", f"array shape {shape!r} invalid")
     if not isinstance(data, (bytes, bytearray)):
         raise WireError("malformed", "array data must be bin")
     dt = np.dtype(dtype)
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
-    if n * dt.itemsize != len(data) or len(data) > MAX_ARRAY_BYTES:
-        raise WireError("malformed", f"array data has {len(data)} bytes, shape {shape} needs {n * dt.itemsize}")
+    need = math.prod(shape) * dt.itemsize  # Python ints: a huge shape cannot wrap round to a small size
+    if need != len(data) or len(data) > MAX_ARRAY_BYTES:
+        raise WireError("malformed", f"array data has {len(data)} bytes, shape {shape} needs {need}")
     return np.frombuffer(bytes(data), dtype=dt).reshape(shape)
 
 
@@ -80,6 +82,7 @@ def encode(msg: pydantic.BaseModel) -> bytes:
 
 
 M = TypeVar("M", bound=pydantic.BaseModel)
+WIRE_CONTEXT = {"wire": True}  # validation context: shared.messages.WireModel checks field presence under it
 
 
 def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
@@ -90,12 +93,24 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
         raise WireError("malformed", f"not msgpack: {exc}") from None
     if not isinstance(raw, dict):
         raise WireError("malformed", "top level must be a map")
-    return validate(cls, _from_wire(raw))
-
-
-def validate(cls: type[M], data: dict[str, Any]) -> M:
-    """Build ``cls`` from decoded data, mapping every pydantic failure onto a WireError reason."""
     try:
+        data = _from_wire(raw)
+    except WireError:
+        raise
+    except Exception as exc:  # e.g. RecursionError from a map nested a thousand deep
+        raise WireError("malformed", f"cannot decode: {type(exc).__name__}") from None
+    return validate(cls, data, wire=True)
+
+
+def validate(cls: type[M], data: dict[str, Any], *, wire: bool = False) -> M:
+    """Build ``cls`` from decoded data, mapping every failure onto a WireError reason.
+
+    ``wire``: the data came off the wire, so types are not coerced (``"1"`` is no number, ``0`` no bool)
+    and every field must be present but those a message declares optional (``WireModel.WIRE_OPTIONAL``):
+    the encoder writes all of them, so a missing one is a producer that does not speak the contract."""
+    try:
+        if wire:
+            return cls.model_validate(data, strict=True, context=WIRE_CONTEXT)
         return cls.model_validate(data)
     except WireError:
         raise
@@ -108,3 +123,5 @@ def validate(cls: type[M], data: dict[str, Any]) -> M:
         first = exc.errors()[0]
         reason = "nonfinite" if first.get("type") == "finite_number" else "schema"
         raise WireError(reason, str(first)[:300]) from None
+    except Exception as exc:  # a validator tripping over input nobody foresaw: still a rejection, never a crash
+        raise WireError("schema", f"{type(exc).__name__}: {str(exc)[:200]}") from None

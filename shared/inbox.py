@@ -9,6 +9,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -35,7 +36,9 @@ class Inbox(Generic[M]):
     """Subscriber that keeps the valid messages of ``cls`` on ``pattern``.
 
     ``max_age_s``: reject when ``now - msg.stamp`` exceeds it (stale). ``queue``: keep up to this many
-    in arrival order for :meth:`get` (0: only the latest per key)."""
+    in arrival order for :meth:`get` (0: only the latest per key). ``key_of``: the key a message must
+    arrive on (e.g. ``lambda m: keys.pose3d(m.human)``); another is rejected as ``key``, since access
+    control grants keys, not payloads, and a payload naming someone else would stand in for them."""
 
     def __init__(
         self,
@@ -48,8 +51,10 @@ class Inbox(Generic[M]):
         queue: int = 0,
         name: str = "",
         logger: logging.Logger | None = None,
+        key_of: Callable[[M], str] | None = None,
     ) -> None:
         self.cls = cls
+        self.key_of = key_of
         self.counters = counters
         self.max_age_s = max_age_s
         self.name = name or cls.__name__.lower()
@@ -84,6 +89,8 @@ class Inbox(Generic[M]):
         self.counters.inc(f"received.{self.name}")
         try:
             msg = decode(self.cls, payload)
+            if self.key_of is not None and (want := _key_or_none(self.key_of, msg)) != key:
+                raise WireError("key", f"payload belongs on {want}")
             if isinstance(msg, Stamped):
                 if self.max_age_s is not None and now - msg.stamp > self.max_age_s:
                     raise WireError("stale", f"capture stamp {now - msg.stamp:.3f} s old > {self.max_age_s} s")
@@ -118,3 +125,10 @@ class Inbox(Generic[M]):
     def undeclare(self) -> None:
         if self._sub is not None:
             self._sub.undeclare()
+
+
+def _key_or_none(key_of: Callable[[M], str], msg: M) -> str | None:
+    try:
+        return key_of(msg)
+    except ValueError:  # an id no key can hold
+        return None

@@ -4,18 +4,18 @@ from __future__ import annotations
 import re
 
 ROOT = "hrc"
-_CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
+_CHUNK = re.compile(r"[A-Za-z0-9_\-.]+")
 
 
 def _chunk(name: str, what: str) -> str:
-    if not _CHUNK.match(name):
+    if not _CHUNK.fullmatch(name):
         raise ValueError(f"{what} {name!r} must match {_CHUNK.pattern} (no '/', '*', '$', '@')")
     return name
 
 
 def is_id(name: str) -> bool:
     """Whether ``name`` can be an id chunk of a key (camera, human, robot, service)."""
-    return bool(_CHUNK.match(name))
+    return bool(_CHUNK.fullmatch(name))
 
 
 def camera_frame(cam: str) -> str:

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from shared.errors import WireError
 from shared.joints import NUM_JOINTS
@@ -24,12 +24,20 @@ MAX_FUTURE_S = 2.0
 PSD_TOL = 1e-9  # relative tolerance for symmetry / negative eigenvalues (scaled by the matrix norm)
 
 
+MAX_F64_ELEMENTS = 8 * 1024 * 1024  # 64 MiB as float64: a byte array cannot grow eightfold on conversion
+
+
 def _as_f64(value: Any) -> np.ndarray:
+    """Real numbers only: strings, bools and objects are no coordinates, even where numpy would convert them."""
     try:
-        a = np.array(value, dtype=np.float64)
+        a = value if isinstance(value, np.ndarray) else np.array(value)
     except (TypeError, ValueError) as exc:
         raise WireError("schema", f"not a numeric array: {exc}") from None
-    return a
+    if a.dtype.kind not in "fiu":
+        raise WireError("schema", f"not a numeric array (dtype {a.dtype})")
+    if a.size > MAX_F64_ELEMENTS:
+        raise WireError("shape", f"array of {a.size} elements is larger than any message needs")
+    return a.astype(np.float64)
 
 
 def _as_bool(value: Any) -> np.ndarray:
@@ -85,8 +93,23 @@ class WireModel(BaseModel):
     infinity in any float field (an ``inf`` validity stamp or speed bound would pass every ``<`` check)."""
 
     model_config = ConfigDict(arbitrary_types_allowed=True, extra="forbid", frozen=False, allow_inf_nan=False)
+    # Fields a producer may leave out (added after wire v1 went out); off the wire every other one must be there.
+    WIRE_OPTIONAL: ClassVar[frozenset[str]] = frozenset()
 
     v: int = WIRE_VERSION
+
+    @model_validator(mode="before")
+    @classmethod
+    def _present(cls, data: Any, info: ValidationInfo) -> Any:
+        """Off the wire (codec context), a field with a default is still required: a producer that drops
+        ``ood`` or ``fallback`` must not be read as saying False."""
+        if isinstance(data, dict) and info.context and info.context.get("wire"):
+            missing = sorted(set(cls.model_fields) - set(data) - cls.WIRE_OPTIONAL)
+            if "v" in missing:
+                raise WireError("version", "message has no wire version field 'v'")
+            if missing:
+                raise WireError("schema", f"{cls.__name__} is missing {', '.join(missing)}")
+        return data
 
     @field_validator("v", mode="before")
     @classmethod
@@ -252,6 +275,8 @@ class Roster(Stamped):
     source: str  # 'simulated' | 'yolo' | ...
     blind_views: dict[str, str] = Field(default_factory=dict)  # cam -> reason
 
+    WIRE_OPTIONAL: ClassVar[frozenset[str]] = frozenset({"blind_views"})  # pose2d before the view checks
+
     @field_validator("blind_views")
     @classmethod
     def _views(cls, v: dict[str, str]) -> dict[str, str]:
@@ -407,6 +432,10 @@ class ShieldStatus(Stamped):
         n = self.link_a.shape[0]
         check_shape("link_b", self.link_b, (n, 3))
         check_shape("link_r", self.link_r, (n,))
+        for name in ("link_a", "link_b", "link_r"):
+            check_finite(name, getattr(self, name))
+        if (self.link_r < 0).any():
+            raise WireError("schema", "link_r must be >= 0")
         return self
 
 

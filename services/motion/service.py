@@ -168,7 +168,7 @@ class MotionService:
         self.stats = Stats()
         self.inbox: Inbox[Pose3D] = Inbox(ctx.session, keys.ALL_POSE3D, Pose3D, ctx.counters,
                                           max_age_s=s.max_pose_age_s, queue=s.queue, name="pose3d",
-                                          logger=ctx.log)
+                                          logger=ctx.log, key_of=lambda m: keys.pose3d(m.human))
         self.rosters: Inbox[Roster] = Inbox(ctx.session, keys.ALL_POSE_ROSTERS, Roster, ctx.counters,
                                             max_age_s=s.max_pose_age_s, queue=s.queue, name="roster", logger=ctx.log)
         self.pub_roster = safety_publisher(ctx.session, keys.OCCUPANCY_ROSTER)
@@ -268,9 +268,6 @@ class MotionService:
 
     def on_pose(self, rec: Received[Pose3D]) -> None:
         msg = rec.msg
-        if keys.chunk(rec.key, 2) != msg.human:
-            self.counters.reject("key", rec.key, f"payload human {msg.human!r}", self.log)
-            return
         track = self.tracks.get(msg.human)
         if track is None:
             if not self.wildcard:

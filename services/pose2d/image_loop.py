@@ -21,7 +21,7 @@ from services.pose2d.detector import StereoInput
 from services.pose2d.pairing import StereoPairer
 from services.pose2d.view_health import ViewHealth, load_references
 from shared import keys
-from shared.inbox import Inbox, Received
+from shared.inbox import Inbox
 from shared.messages import Frame
 from shared.service import ServiceContext
 
@@ -39,12 +39,6 @@ def frame_image(frame: Frame) -> np.ndarray:
     if img is None or img.shape[:2] != (frame.height, frame.width):
         raise ValueError(f"JPEG of {frame.cam} seq={frame.seq} does not decode to {frame.width}x{frame.height}")
     return img
-
-
-def from_its_camera(rec: Received[Frame]) -> bool:
-    """Whether the frame came on its own camera's key: a frame of cam1 on cam0's key is a misconfigured or
-    impersonating publisher (the ACL grants keys, not payloads), and pairing it would mix two cameras up."""
-    return keys.chunk(rec.key, 2) == rec.msg.cam
 
 
 class SizeMismatch(ValueError):
@@ -88,14 +82,12 @@ def run_images(ctx: ServiceContext[Pose2DSettings], node: "Pose2DNode", health: 
     sizes = calibrated_sizes(node)
     pairer = StereoPairer(cams, ctx.counters)
     inbox = Inbox(ctx.session, keys.ALL_FRAMES, Frame, ctx.counters, max_age_s=s.stale_s, queue=FRAME_QUEUE,
-                  name="frame", logger=log)
+                  name="frame", logger=log, key_of=lambda m: keys.camera_frame(m.cam))
     last_log = time.monotonic()
     try:
         while not ctx.stop.is_set():
             rec = inbox.get(timeout=0.1)
-            if rec is not None and not from_its_camera(rec):
-                ctx.counters.reject("key", rec.key, f"payload camera {rec.msg.cam!r}", log)
-            elif rec is not None:
+            if rec is not None:
                 pair = pairer.add(rec.msg)
                 if pair is not None:
                     if time.time() - pair[0].stamp > s.stale_s:

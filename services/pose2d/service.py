@@ -249,7 +249,7 @@ def run(ctx: ServiceContext[Pose2DSettings]) -> None:
         return
     ctx.ready()
     inbox = Inbox(ctx.session, keys.ALL_SIM_TRUTH, SimTruth, ctx.counters, max_age_s=s.stale_s,
-                  queue=INPUT_QUEUE, name="truth", logger=log)
+                  queue=INPUT_QUEUE, name="truth", logger=log, key_of=lambda m: keys.sim_truth(m.human))
     grouper = TruthGrouper(ctx.counters, s.group_wait_s)
     last_log = time.monotonic()
     try:

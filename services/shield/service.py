@@ -136,7 +136,8 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
     mode = make_mode(cfg)
     sp = sp_iso(cfg)
     inbox = OccupancyInbox(ctx.session, keys.ALL_OCCUPANCY, Occupancy, counters,
-                           max_age_s=cfg.max_data_age_s, name="occupancy", logger=log)
+                           max_age_s=cfg.max_data_age_s, name="occupancy", logger=log,
+                           key_of=lambda m: keys.occupancy(m.human))
     rosters = RosterInbox(ctx.session, keys.OCCUPANCY_ROSTER, Roster, counters, max_age_s=cfg.max_data_age_s,
                           name="roster", logger=log)
     alive = AliveWatcher(ctx.session)

@@ -144,15 +144,6 @@ def test_a_frame_of_another_size_than_calibrated_is_refused():
         stereo_input(pair, ("cam0", "cam1"), ViewHealth(), {**sizes, "cam1": (1280, 720)})
 
 
-def test_a_frame_on_another_cameras_key_is_not_that_camera():
-    from services.pose2d.image_loop import from_its_camera
-    from shared.inbox import Received
-
-    f = frame("cam1", 0, cell_image(1))
-    assert from_its_camera(Received(keys.camera_frame("cam1"), f, time.time(), time.monotonic()))
-    assert not from_its_camera(Received(keys.camera_frame("cam0"), f, time.time(), time.monotonic()))
-
-
 def test_a_blind_view_drops_its_detections_and_the_roster_names_it(client_factory, caplog):
     """The real pose2d node (simulated detector, real session): with cam 'left' blind the person both views
     see becomes a one-view person (kept on their ray, OOD), and the tick's roster lists the blind view."""

@@ -67,6 +67,8 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
                 n = len(rosters)
             phase = "seeing" if n < 20 else "dark" if n < 30 else "frozen" if n < 40 else "resized"
             if phase == "resized" and sum(p == phase for p, _ in sent_in.values()) >= 10:
+                phase = "rekeyed"  # no roster comes of a resized pair, so these follow by count
+            if phase == "rekeyed" and sum(p == phase for p, _ in sent_in.values()) >= 10:
                 break
             stamp = time.time()
             sent_in[stamp] = (phase, sum(p == phase for p, _ in sent_in.values()))
@@ -79,7 +81,8 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
                     img = frozen
                 if phase == "resized" and c == cams[1]:  # reconfigured after calibration: not its camera model
                     img = cv2.resize(img, (2 * W, 2 * H))
-                pubs[c].put(encode(Frame(seq=sent, stamp=stamp, cam=c, width=img.shape[1], height=img.shape[0],
+                on = cams[0] if phase == "rekeyed" else c  # cam1's frames on cam0's key: not cam0's frames
+                pubs[on].put(encode(Frame(seq=sent, stamp=stamp, cam=c, width=img.shape[1], height=img.shape[0],
                                          encoding="bgr8", data=img.tobytes(), source="file")))
             sent += 1
             time.sleep(0.1)
@@ -103,5 +106,6 @@ def test_yolo_backend_publishes_a_roster_per_frame_pair(router_endpoint, client_
         phase, k = sent_in[r.stamp]
         want = {} if phase == "frozen" and k < 2 else expected[phase]  # frozen from the third copy on
         assert r.blind_views == want, (phase, k, r.blind_views)
-    assert {sent_in[r.stamp][0] for r in rosters} == set(expected)  # and no roster from a resized pair
+    assert {sent_in[r.stamp][0] for r in rosters} == set(expected)  # and none from a resized or rekeyed pair
     assert "rejected shape" in err and f"calibrated for {W}x{H}" in err, err[-3000:]
+    assert "rejected key" in err and f"belongs on {keys.camera_frame(cams[1])}" in err, err[-3000:]

@@ -9,7 +9,7 @@ import pytest
 
 from shared.codec import _to_wire, decode, decode_array, encode, encode_array
 from shared.errors import WireError
-from shared.messages import MotionPrediction, Occupancy, Pose3D, Roster, ShieldCommand
+from shared.messages import MotionPrediction, Occupancy, Pose3D, Roster, ShieldCommand, ShieldStatus
 from shared.body import PART_JOINTS, PART_NAMES
 
 
@@ -48,6 +48,19 @@ def test_pose_round_trip_is_exact():
     assert q.seq == p.seq and q.stamp == p.stamp and q.v == 1
 
 
+def _nested(depth):
+    v = 0
+    for _ in range(depth):
+        v = [v]
+    return v
+
+
+def _drop(msg, field):
+    d = _to_wire(msg)
+    del d[field]
+    return msgpack.packb(d, use_bin_type=True)
+
+
 def _tamper(msg, **fields):
     d = _to_wire(msg)
     d.update(fields)
@@ -69,6 +82,23 @@ def _tamper(msg, **fields):
         (lambda: _tamper(pose(), stamp=float("nan")), "nonfinite"),
         (lambda: _tamper(pose(), extra_field=1), "schema"),
         (lambda: _tamper(pose(), joints={"dtype": "<f8", "shape": [13, 3], "data": b"123"}), "malformed"),
+        # hostile array maps: each once escaped decode() as TypeError / ValueError / RecursionError
+        (lambda: _tamper(pose(), joints={"dtype": ["<f8"], "shape": [13, 3], "data": b""}), "malformed"),
+        (lambda: _tamper(pose(), joints={"dtype": "<f8", "shape": [2**62, 4], "data": b""}), "malformed"),
+        (lambda: _tamper(pose(), joints={"dtype": "<f8", "shape": [2**32, 2**32], "data": b""}), "malformed"),
+        (lambda: _tamper(pose(), joints={"dtype": "<f8", "shape": [1] * 70, "data": b"\0" * 8}), "malformed"),
+        (lambda: _tamper(pose(), source=_nested(990)), "malformed"),
+        # off the wire nothing is coerced: mistyped scalars and arrays are schema errors, not True/1/floats
+        (lambda: _tamper(pose(), seq=True), "schema"),
+        (lambda: _tamper(pose(), stamp=str(time.time())), "schema"),
+        (lambda: _tamper(pose(), ood="no"), "schema"),
+        (lambda: _tamper(pose(), ood=0), "schema"),
+        (lambda: _tamper(pose(), joints=[["1", "2", "3"]] * 13), "schema"),
+        (lambda: _tamper(pose(), joints=encode_array(np.ones((13, 3), bool))), "schema"),
+        # a field the encoder always writes is required, however the model defaults it
+        (lambda: _drop(pose(), "v"), "version"),
+        (lambda: _drop(pose(), "ood_reason"), "schema"),
+        (lambda: _drop(pose(), "frame_id"), "schema"),
     ],
 )
 def test_bad_payloads_raise_one_typed_error(payload_fn, reason):
@@ -140,6 +170,38 @@ def test_no_float_field_takes_nan_or_infinity():
             decode(cls, payload)
         assert e.value.reason == "nonfinite", (cls.__name__, e.value)
     assert decode(ShieldCommand, encode(cmd)).valid_until == cmd.valid_until
+
+
+def test_numbers_still_arrive_as_numbers():
+    """Strict wire types refuse what a producer did not mean, not plain numbers: ints in float fields and
+    integer or list arrays in float arrays are what other clients send."""
+    q = decode(Pose3D, _tamper(pose(), stamp=int(time.time()), joints=[[1, 2, 3.5]] * 13))
+    assert q.joints.dtype == np.float64 and q.joints[0].tolist() == [1.0, 2.0, 3.5]
+    q = decode(Pose3D, _tamper(pose(), joints=encode_array(np.ones((13, 3), np.uint8))))
+    assert q.joints.dtype == np.float64 and q.joints.sum() == 39
+
+
+def test_only_declared_optional_fields_may_be_left_out():
+    r = Roster(seq=3, stamp=time.time(), humans=[], unaccounted=0, source="yolo", blind_views={"cam0": "frozen"})
+    assert decode(Roster, _drop(r, "blind_views")).blind_views == {}  # a pose2d from before the view checks
+    with pytest.raises(WireError) as err:
+        decode(Roster, _drop(r, "unaccounted"))
+    assert err.value.reason == "schema"
+    # Python callers still get the defaults: only the wire asks for every field
+    assert Pose3D(seq=1, stamp=time.time(), human="h0", ood=True, source="simulated").ood_reason == ""
+
+
+def test_shield_status_geometry_is_finite_and_radii_non_negative():
+    st = ShieldStatus(seq=0, stamp=time.time(), robot="panda", state="STOP", reason="x", data_age_s=None,
+                      min_separation_m=None, link_a=np.zeros((1, 3)), link_b=np.zeros((1, 3)),
+                      link_r=np.full(1, 0.1), cycle_ms_p50=1.0, cycle_ms_p99=1.0, counters={})
+    assert decode(ShieldStatus, encode(st)).link_r.tolist() == [0.1]
+    for bad, reason in ((dict(link_a=encode_array(np.full((1, 3), np.inf))), "nonfinite"),
+                        (dict(link_b=encode_array(np.full((1, 3), np.nan))), "nonfinite"),
+                        (dict(link_r=encode_array(np.full(1, -0.1))), "schema")):
+        with pytest.raises(WireError) as err:
+            decode(ShieldStatus, _tamper(st, **bad))
+        assert err.value.reason == reason, bad
 
 
 def test_roster_round_trip_and_checks():

@@ -37,6 +37,19 @@ def test_inbox_unit_reasons():
     assert snap["accepted.pose3d"] == 2
 
 
+def test_a_payload_on_another_key_is_rejected():
+    """Access control grants keys, not payloads: h0's pose on h1's key is nobody's, and it does not touch
+    the order bookkeeping of the key it came on."""
+    c = Counters()
+    ib = Inbox(None, keys.ALL_POSE3D, Pose3D, c, key_of=lambda m: keys.pose3d(m.human))
+    now = time.time()
+    assert ib.handle(keys.pose3d("h1"), encode(make_pose(5, now))) is None
+    assert c.get("rejected.key") == 1 and keys.pose3d("h1") not in ib.latest()
+    assert ib.handle(keys.pose3d("h1"), encode(make_pose(5, now).model_copy(update={"human": "h1"})))
+    assert ib.handle(keys.pose3d("h0"), encode(make_pose(1, now)))
+    assert c.get("accepted.pose3d") == 2
+
+
 def test_inbox_over_router(client_factory):
     pub_s, sub_s = client_factory(), client_factory()
     c = Counters()

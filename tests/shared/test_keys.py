@@ -15,7 +15,7 @@ def test_key_layout():
     assert keys.chunk(keys.occupancy("h7"), 2) == "h7"
 
 
-@pytest.mark.parametrize("bad", ["a/b", "*", "h$", "@v2", ""])
+@pytest.mark.parametrize("bad", ["a/b", "*", "h$", "@v2", "", "h0\n", "\nh0"])
 def test_bad_ids_rejected(bad):
     with pytest.raises(ValueError):
         keys.occupancy(bad)

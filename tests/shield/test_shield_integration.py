@@ -2,6 +2,7 @@
 data -> STOP within 200 ms of the last message, resumes by itself, bad input counted and never CONTINUE."""
 from __future__ import annotations
 
+import collections
 import os
 import signal
 import subprocess
@@ -101,11 +102,15 @@ def bad_payloads() -> dict[str, bytes]:
     good = msgpack.unpackb(encode(person_occupancy(FAR, human="h1")), raw=False)
     nan = dict(good, centers=dict(good["centers"], data=np.full((11, 13, 3), np.nan).tobytes()))
     shape = dict(good, centers={"dtype": "<f8", "shape": [11, 12, 3], "data": np.zeros((11, 12, 3)).tobytes()})
+    # a shape whose element count wraps round to 0 in int64 (once crashed the decoder instead of rejecting)
+    wrap = dict(good, centers={"dtype": "<f8", "shape": [2**62, 4], "data": b""})
     return {
         "malformed": b"\xc1not msgpack",
+        "malformed/wrapping shape": msgpack.packb(wrap, use_bin_type=True),
         "nonfinite": msgpack.packb(nan, use_bin_type=True),
         "shape": msgpack.packb(shape, use_bin_type=True),
         "stale": encode(person_occupancy(FAR, human="h1", stamp=time.time() - 1.0)),
+        "key": encode(person_occupancy(FAR, human="h0")),  # h0's sets on h1's key: nobody's
     }
 
 
@@ -192,8 +197,8 @@ def test_shield_over_the_wire(shield, client_factory, router_endpoint):
         time.sleep(0.15)  # next status (25 Hz)
         st = rec.status
         assert st is not None and st.link_a.shape[1] == 3 and st.link_r.shape == (st.link_a.shape[0],)
-        for reason in ("malformed", "nonfinite", "shape", "stale"):
-            assert st.counters.get(f"rejected.{reason}", 0) >= 1, st.counters
+        for reason, n in collections.Counter(name.split("/")[0] for name in bad_payloads()).items():
+            assert st.counters.get(f"rejected.{reason}", 0) >= n, st.counters
         assert st.cycle_ms_p99 > 0 and st.sp_iso_m is not None and st.min_separation_m is not None
         assert shield.poll() is None, "shield must survive bad input"
     finally:
