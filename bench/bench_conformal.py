@@ -17,7 +17,11 @@ Rows (all through the same sphere-set code path: centre, radius, ball membership
 - ``maxscore_unweighted_eps*`` (w = 1, all of S11), ``pooled_eps0.01``, ``ellipsoid_eps0.01``
   (Mahalanobis score), ``*_binned_*`` (Mondrian lambda_max bins; only when C varies) and the
   constant-velocity predictor's rows (``cv_*``) as extras;
-- ``iso_1.6`` / ``iso_2.0``: ISO 13855 balls 5 mm + v t around the last observed pose.
+- ``iso_1.6`` / ``iso_2.0``: ISO 13855 balls 5 mm + v t around the last observed pose;
+- ``iso_capped_maxscore_session_eps0.01``: the deployed row's sets as the motion service publishes
+  them with ``iso_cap`` on: services/motion/occupancy_builder.predicted_sets(..., iso_cap=True) per
+  test window, i.e. each conformal ball replaced by the ISO 13855 ball (v_max 2.0 m/s, the service
+  default, anchored at the window's last input pose, r_meas as the iso rows) where that one is smaller.
 
 Volumes: ``volume_paper_m3`` = 4/3 pi mean(r)^3 (the paper's 0.191 / 0.017), ``volume_mean_m3`` =
 mean of per-sphere volumes. Coverage intervals are Clopper-Pearson 95 % over cells / windows; the
@@ -45,7 +49,8 @@ import numpy as np
 from scipy import stats
 
 from services.motion import conformal as cf
-from services.motion.iso13855 import measurement_radius
+from services.motion.iso13855 import Anchor, Iso13855Sets, measurement_radius
+from services.motion.occupancy_builder import ArtefactRadii, predicted_sets
 from services.motion.windows import WindowBank, load_sequences
 from shared.artefacts import update_manifest
 from shared.h36m import resolve_data_dir
@@ -69,6 +74,8 @@ INPUTS_DOC = {"gt": "ground-truth poses (model's nominal input covariance)",
 INPUTS_SUFFIX = {"gt": "", "simulated": "_estinputs"}
 SIM_RIG_BATCH = 64  # windows sharing one simulated stereo rig
 PAPER_ROWS = {"iso_1.6": (97.93, 0.191), "paper_eps0.01": (98.25, 0.017)}
+DEPLOYED_ROW = "maxscore_session_eps0.01"  # the motion service's default calibration (services/motion/config.py)
+ISO_CAP_V_MAX = 2.0  # the motion service's default v_max (shared.reachability.DEPLOYMENT_SPEED)
 
 
 # --------------------------------------------------------------------------- predictors
@@ -272,14 +279,15 @@ def _metrics(inside: np.ndarray, radii: np.ndarray, extra: dict | None = None,
     return m
 
 
-def _continuous(test: dict, r: np.ndarray, mid_key: str) -> dict:
+def _continuous(test: dict, r: np.ndarray, mid_key: str | np.ndarray) -> dict:
     """Time-continuous extension (paper Sec. III-C, shared.reachability.grow_radius_at): the truth
     20 ms after each step (50 fps frames) against the latest step's ball grown by 20 ms * v.
-    Step 0 is the current measurement with radius r_meas. Windows without the 50 fps frame are skipped."""
+    Step 0 is the current measurement with radius r_meas. Windows without the 50 fps frame are skipped.
+    ``mid_key``: the test key of the mid-step distances to each step's centre, or those distances [N, K, J]."""
     r = np.broadcast_to(r, test["dist"].shape)
     r0 = test["r_meas"].astype(np.float64)[:, None, :]
     r_steps = np.concatenate([r0, r[:, :-1]], axis=1)
-    mid = test[mid_key].astype(np.float64)
+    mid = (test[mid_key] if isinstance(mid_key, str) else mid_key).astype(np.float64)
     ok = np.isfinite(mid).all(axis=(1, 2))
     out = {}
     offsets = DT * np.arange(K_P)  # steps 0..K-1; step K's own mid-point is past the horizon
@@ -372,7 +380,7 @@ def evaluate(model: _Model, cal: dict, test: dict, eps_list: list[float], prefix
         data_s = {**data, "delta": cf.SESSION_DELTA}
         arts.append(("session", "per_cell_session", alpha_s, None, n_cal, n_rec, data_s, None))
         alpha_sw = cf.calibrate_max_score_session(a_cal[wcal], cal["group"][wcal], eps, weights)
-        rows[f"{prefix}maxscore_session_{tag}"] = _sphere_row(test, alpha_sw, {
+        rows[f"{prefix}maxscore_session_{tag}"] = _sphere_row(test, alpha_sw, {"_alpha": alpha_sw.tolist(),
             **base, **sess, "calibrator": f"max_score_session (weights on half the S11 recordings, alpha* = rank "
             f"{cf.conformal_rank(rec_half, cf.SESSION_DELTA)} of the other {rec_half} recordings' quantiles)",
             "n_calibration_windows": n_half, "n_calibration_recordings": rec_half,
@@ -431,6 +439,88 @@ def iso_rows(test: dict) -> dict:
     return rows
 
 
+class _AlphaRadii:
+    """RadiusModel of an in-memory alpha [K, J] (no artefact written: smoke runs, --no-artefacts); the
+    same radius formula as ArtefactRadii (services.motion.conformal.radii_from_alpha)."""
+
+    calibration_id = "in-memory alpha (no artefact written)"
+
+    def __init__(self, alpha: np.ndarray, epsilon: float) -> None:
+        self.alpha, self.epsilon = np.asarray(alpha, dtype=np.float64), float(epsilon)
+
+    def radii(self, covs: np.ndarray) -> np.ndarray:
+        return cf.radii_from_alpha(covs, self.alpha)
+
+
+def iso_capped_row(test: dict, row: dict, model: _Model, v_max: float = ISO_CAP_V_MAX) -> dict:
+    """The conformal row ``row`` as the motion service publishes it with ``iso_cap`` on: per test window,
+    services/motion/occupancy_builder.predicted_sets(iso, M, C, radii, iso_cap=True) with the ISO 13855
+    sets of services/motion/iso13855.Iso13855Sets (v_max, anchored at the window's last input pose with
+    the iso rows' r_meas, age 0) and the row's calibration (its artefact when written, via ArtefactRadii).
+
+    The cells keep distances, not positions, so predicted_sets gets tagged centres (anchor at 0, M at 1)
+    and C = lambda_max I (same lambda_max, so the same radii): a cell whose returned centre is the anchor
+    is measured with the truth's distance to the last input pose, the others with its distance to M.
+    Both iso_cap=False (must reproduce ``row`` exactly) and iso_cap=True go through predicted_sets."""
+    lam = test["lam"].astype(np.float64)
+    r_meas = test["r_meas"].astype(np.float64)
+    n, k, j = lam.shape
+    art = row.get("artefact")
+    radius_model = (ArtefactRadii(str(ROOT / art["path"]), model.path)
+                    if art else _AlphaRadii(np.asarray(row["_alpha"]), row["epsilon"]))
+    iso_b = Iso13855Sets(v_max, k, DT, chi2_level=MEAS_CHI2_LEVEL, r_min=R_MEAS_M)
+    anchor_pose, means_tag = np.zeros((j, 3)), np.ones((k, j, 3))
+    eye = np.eye(3)
+    radii = {cap: np.empty((n, k, j)) for cap in (False, True)}
+    at_anchor = {cap: np.empty((n, k, j), bool) for cap in (False, True)}
+    fallback = np.zeros(n, bool)
+    t0 = time.perf_counter()
+    for i in range(n):
+        iso_sets = iso_b.sets(0.0, Anchor(anchor_pose, r_meas[i], 0.0), j)
+        covs = lam[i][..., None, None] * eye
+        for cap in (False, True):
+            built = predicted_sets(iso_sets, means_tag, covs, radius_model, iso_cap=cap)
+            if not built.sets.valid.all():
+                raise RuntimeError(f"window {i}: predicted_sets returned invalid steps")
+            radii[cap][i] = built.sets.radii[1:]
+            at_anchor[cap][i] = (built.sets.centers[1:] == 0.0).all(axis=-1)
+            fallback[i] |= built.fallback
+    log.info("iso-capped %s: %d windows through predicted_sets in %.1f s", DEPLOYED_ROW, n, time.perf_counter() - t0)
+
+    def inside(cap: bool) -> np.ndarray:
+        return np.where(at_anchor[cap], test["iso"] <= radii[cap], test["dist"] <= radii[cap])
+
+    uncapped = _metrics(inside(False), radii[False], None, test["group"])
+    same = all(uncapped[key] == row[key] for key in ("per_cell_coverage", "per_window_coverage", "volume_mean_m3"))
+    if not same:
+        raise RuntimeError(f"predicted_sets(iso_cap=False) does not reproduce {DEPLOYED_ROW}: "
+                           f"{[(key, uncapped[key], row[key]) for key in ('per_cell_coverage', 'per_window_coverage', 'volume_mean_m3')]}")
+    capped = at_anchor[True] & ~at_anchor[False]
+    r = radii[True]
+    # mid-step k is measured from step k's centre (step 0: the last input pose, for either centre)
+    prev_anchor = np.concatenate([np.ones((n, 1, j), bool), at_anchor[True][:, :-1]], axis=1)
+    mid = np.where(prev_anchor, test["mid_iso"], test["mid_dist"])
+    m = _metrics(inside(True), r, {
+        "epsilon": row["epsilon"],
+        "set_construction": f"services.motion.occupancy_builder.predicted_sets(..., iso_cap=True): {DEPLOYED_ROW}'s "
+                            f"conformal ball, replaced by the ISO 13855 ball (v_max {v_max} m/s, anchored at the "
+                            "window's last input pose) where that is smaller",
+        "conformal_row": DEPLOYED_ROW,
+        "calibration_id": radius_model.calibration_id,
+        "calibration_path": art["path"] if art else None,
+        "v_max_m_s": v_max,
+        "r_meas_m": float(r_meas.mean()),
+        "capped_cell_fraction": float(capped.mean()),
+        "capped_cell_fraction_per_step": capped.mean(axis=(0, 2)).tolist(),
+        "windows_with_a_capped_cell": float(capped.any(axis=(1, 2)).mean()),
+        "fallback_windows": int(fallback.sum()),
+        "uncapped_reproduces_row": same,
+        "note": "guarantee: P(miss) <= eps + P(speed bound violated); the uncapped row holds eps alone",
+    }, test["group"])
+    m["time_continuous"] = _continuous(test, r, mid)
+    return m
+
+
 def aci_replay(test: dict, alpha: np.ndarray, eps: float, edges: np.ndarray | None = None) -> dict:
     """Replay the adaptive conformal monitor (services/motion/aci.py) over every S5 recording in time
     order (phase 0 windows, 25 Hz) with the given certified sets; the monitor never changes them."""
@@ -476,23 +566,34 @@ def _print_table(rows: dict, model_name: str, n_test: int, n_rec: int, inputs: s
     out.write(f"\nTable II - conformal prediction sets on H3.6M {TEST_SUBJECT} (calibrated on {CAL_SUBJECT}); "
               f"model {model_name}; {n_test} windows from {n_rec} recordings; deployment protocol; "
               f"inputs: {INPUTS_DOC[inputs]}\n")
-    hdr = (f"{'method':34s} {'cell cov %':>10s} {'95% CI rec.':>15s} {'window cov %':>12s} {'95% CI rec.':>15s} "
+    hdr = (f"{'method':36s} {'cell cov %':>10s} {'95% CI rec.':>15s} {'window cov %':>12s} {'95% CI rec.':>15s} "
            f"{'V paper m3':>10s} {'V mean m3':>10s} {'r p50/p95 m':>12s} {'mid cov % v2':>12s}")
     out.write(hdr + "\n" + "-" * len(hdr) + "\n")
     for name, (cov, vol) in PAPER_ROWS.items():
         label = "ISO 13855:2010 (paper)" if name.startswith("iso") else "conformal sets (paper)"
-        out.write(f"{label:34s} {cov:10.2f} {'':>15s} {'':>12s} {'':>15s} {vol:10.3f}\n")
+        out.write(f"{label:36s} {cov:10.2f} {'':>15s} {'':>12s} {'':>15s} {vol:10.3f}\n")
 
     def ci(m: dict, key: str) -> str:
         lo, hi = m.get(f"{key}_ci95_recordings", m[f"{key}_ci95"])
         return f"[{100 * lo:.2f},{100 * hi:.2f}]"
 
-    for name, m in rows.items():
+    def line(name: str, m: dict) -> str:
         rp = m["radius_percentiles_m"]
-        out.write(f"{name:34s} {100 * m['per_cell_coverage']:10.2f} {ci(m, 'per_cell_coverage'):>15s} "
-                  f"{100 * m['per_window_coverage']:12.2f} {ci(m, 'per_window_coverage'):>15s} "
-                  f"{m['volume_paper_m3']:10.4f} {m['volume_mean_m3']:10.4f} "
-                  f"{rp['p50']:5.3f}/{rp['p95']:5.3f} {_mid(m):>12s}\n")
+        return (f"{name:36s} {100 * m['per_cell_coverage']:10.2f} {ci(m, 'per_cell_coverage'):>15s} "
+                f"{100 * m['per_window_coverage']:12.2f} {ci(m, 'per_window_coverage'):>15s} "
+                f"{m['volume_paper_m3']:10.4f} {m['volume_mean_m3']:10.4f} "
+                f"{rp['p50']:5.3f}/{rp['p95']:5.3f} {_mid(m):>12s}\n")
+
+    for name, m in rows.items():
+        out.write(line(name, m))
+    capped = f"iso_capped_{DEPLOYED_ROW}"
+    if capped in rows:
+        c = rows[capped]
+        out.write(f"\nISO cap (motion iso_cap=True) on the deployed row: {100 * c['capped_cell_fraction']:.2f} % of cells "
+                  f"take the ISO ball ({100 * c['windows_with_a_capped_cell']:.2f} % of windows have one)\n")
+        for name in (DEPLOYED_ROW, capped, "iso_2.0"):
+            if name in rows:
+                out.write(line(name, rows[name]))
     out.write("V paper = 4/3 pi mean(r)^3 (the paper's metric); V mean = mean of per-sphere volumes. "
               "CIs: 95 % bootstrap over whole S5 recordings (windows of a recording overlap; the Clopper-Pearson "
               "*_ci95 in the json assume independent cells/windows and are optimistic).\n"
@@ -563,12 +664,15 @@ def main(argv: list[str] | None = None) -> int:
                     "n_calibration_recordings": int(cal["n_recordings"])}
         rows.update(evaluate(model, cal, test, eps_list, prefix, artefacts=not args.no_artefacts
                              and args.max_windows is None, inputs=args.inputs))
+        if not prefix and DEPLOYED_ROW in rows:
+            rows[f"iso_capped_{DEPLOYED_ROW}"] = iso_capped_row(test, rows[DEPLOYED_ROW], model)
     main = next(k for k in ("maxscore_eps0.01",) if k in rows)
     rows[main]["aci_monitor"] = aci_replay(test_main, np.asarray(rows[main]["_alpha"]), 0.01)
     for row in rows.values():
         row.pop("_alpha", None)
     order = ["paper_eps0.01", "scaled_session_eps0.01", "maxscore_eps0.01", "session_eps0.01", "maxscore_session_eps0.01",
-             "paper_eps0.001", "scaled_session_eps0.001", "maxscore_eps0.001", "session_eps0.001", "maxscore_session_eps0.001", "iso_1.6", "iso_2.0"]
+             "paper_eps0.001", "scaled_session_eps0.001", "maxscore_eps0.001", "session_eps0.001", "maxscore_session_eps0.001", "iso_1.6", "iso_2.0",
+             f"iso_capped_{DEPLOYED_ROW}"]
     rows = {k: rows[k] for k in order if k in rows} | {k: v for k, v in rows.items() if k not in order}
     result = {
         "must_show": must_show_summary(rows),

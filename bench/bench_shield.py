@@ -11,7 +11,9 @@ artefact in models/); the shield runs its real cycle (services/shield/decision.p
   deployment model (models/motion_deployment_j13.pt, 50 observed frames) with its max-score
   calibration when both files exist, else the constant-velocity predictor with its max-score
   calibration (``setup.set_types`` says which ran); OOD frames fall back to ISO sets (fallback flag)
-  and break the input window, as motion does;
+  and break the input window, as motion does; each ball capped at the ISO 13855 ball where that is
+  smaller, as the motion service does by default (its ``iso_cap``);
+- ``conformal_uncapped``: the same model and calibration with ``iso_cap`` off (the conformal balls alone);
 - ``conformal_cv``: constant-velocity predictor with the paper's per-cell calibration (extra row);
 - ``iso``: ISO 13855 balls r_meas + v_max t around the last valid measured pose;
 - ``unshielded`` (control, no cycle timings): the shield off, full speed every cycle, so the contact
@@ -42,12 +44,13 @@ import logging
 import platform
 import subprocess
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from services.camera.simulation.scene import build_scene
+from services.motion.config import MotionSettings
 from services.motion.constant_velocity import ConstantVelocityPredictor
 from services.motion.iso13855 import Iso13855Sets
 from services.motion.occupancy_builder import ArtefactRadii, occupancy_message, predicted_sets
@@ -75,7 +78,10 @@ LEARNED_MODEL = ROOT / "models" / "motion_deployment_j13.pt"
 LEARNED_CAL = ROOT / "models" / "calibration_motion_deployment_j13_maxscore_session_eps0.01.json"
 CV_MAXSCORE_CAL = ROOT / "models" / "calibration_constant_velocity_maxscore_eps0.01.json"
 CV_PAPER_CAL = ROOT / "models" / "calibration_constant_velocity_paper_eps0.01.json"
-SET_TYPES: dict[str, str] = {"conformal": "learned_or_cv", "iso": "iso", "conformal_cv": "cv_paper"}
+SET_TYPES: dict[str, str] = {"conformal": "learned_or_cv", "conformal_uncapped": "learned_or_cv_uncapped",
+                             "iso": "iso", "conformal_cv": "cv_paper"}
+UNCAPPED = "_uncapped"  # kind suffix: the same set model with predicted_sets(..., iso_cap=False)
+SERVICE_ISO_CAP = bool(MotionSettings.model_fields["iso_cap"].default)  # what the motion service publishes
 # Control row: the same robot with the shield off (full-speed plan every cycle, people ignored). It
 # shows that the contact metric fires when nothing stops the robot (the check is not vacuous).
 CONTROL = "unshielded"
@@ -121,12 +127,15 @@ class SetModel:
     k_in: int
     calibration: Path | None
     model_path: Path | None = None
+    iso_cap: bool = SERVICE_ISO_CAP  # predicted_sets(..., iso_cap=...) (motion setting iso_cap)
 
 
 def set_model(kind: str, cache: dict) -> SetModel:
     if kind in cache:
         return cache[kind]
-    if kind == "iso":
+    if kind.endswith(UNCAPPED):
+        m = replace(set_model(kind[:-len(UNCAPPED)], cache), iso_cap=False)
+    elif kind == "iso":
         m = SetModel("iso13855", None, 1, None)
     elif kind == CONTROL:
         m = SetModel(CONTROL, None, 1, None)
@@ -175,7 +184,7 @@ class OccupancySource:
                                      model_id="iso13855", fallback=ood, ood=ood)
         # ground-truth inputs with the model's nominal input covariance (as calibrated)
         means, covs = self.model.predictor.predict(np.stack(self.hist), None)
-        built = predicted_sets(iso_sets, means, covs, self.radii)
+        built = predicted_sets(iso_sets, means, covs, self.radii, iso_cap=self.model.iso_cap)
         return occupancy_message("h0", self.seq, stamp, built.sets, mode="conformal", v_max=V_MAX,
                                  model_id=self.model.name, epsilon=self.radii.epsilon,
                                  calibration_id=self.radii.calibration_id, fallback=built.fallback)
@@ -189,7 +198,7 @@ def truth_clearance(pose: np.ndarray, q: np.ndarray) -> float:
 
 
 def run_episode(name: str, spec: ScenarioSpec, model: SetModel, seed: int, cfg: ShieldSettings) -> tuple[dict, list, list]:
-    sets = model.name
+    sets = model.name + ("" if model.iso_cap else " (uncapped)")
     motion = build_scene(spec.scene, seed).humans[0].motion
     cell = build_cell(cfg)
     robot = SimulatedRobot(cell.path)
@@ -291,11 +300,11 @@ def main(argv: list[str] | None = None) -> int:
             results[name][sets] = r
             wall_all += wall
             cpu_all += cpu
-            log.info("%-15s %-9s contacts %d  full speed %.2f s  cycles %d (%.2f)  min clearance %.3f m  %s",
+            log.info("%-15s %-17s contacts %d  full speed %.2f s  cycles %d (%.2f)  min clearance %.3f m  %s",
                      name, sets, r["contacts_at_speed"], r["time_full_speed_s"], r["cycles_completed"],
                      r["path_progress_cycles"], r["min_truth_clearance_m"], r["states"])
         results[name][CONTROL] = run_episode(name, SCENARIOS[name], set_model(CONTROL, models), args.seed, cfg)[0]
-        log.info("%-15s %-9s contacts %d  (shield off)", name, CONTROL, results[name][CONTROL]["contacts_at_speed"])
+        log.info("%-15s %-17s contacts %d  (shield off)", name, CONTROL, results[name][CONTROL]["contacts_at_speed"])
     for name in (n for n in SWEEP if n in names and args.sweep_seeds > 1):
         sweep: dict = {}
         for sets, kind in {**SET_TYPES, CONTROL: CONTROL}.items():
@@ -304,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
             sweep[sets] = {"contacts_at_speed": [r["contacts_at_speed"] for r in rows],
                            "time_full_speed_s": [r["time_full_speed_s"] for r in rows],
                            "min_truth_clearance_m": [r["min_truth_clearance_m"] for r in rows]}
-            log.info("%s seeds 0..%d %-9s contacts %s  full speed %s s  min clearance %s", name, args.sweep_seeds - 1,
+            log.info("%s seeds 0..%d %-17s contacts %s  full speed %s s  min clearance %s", name, args.sweep_seeds - 1,
                      sets, sweep[sets]["contacts_at_speed"], sweep[sets]["time_full_speed_s"],
                      sweep[sets]["min_truth_clearance_m"])
         results[f"{name}_seeds"] = sweep
@@ -322,11 +331,19 @@ def main(argv: list[str] | None = None) -> int:
     tot_i = sum(results[n]["iso"]["time_full_speed_s"] for n in names)
     ratio["all"] = round(tot_c / tot_i, 3) if tot_i > 0 else None  # summed over the scenarios run
     results["full_speed_ratio_conformal_over_iso"] = ratio  # None: ISO never reached full speed
+    ratio_cap = {}
+    for name in names:
+        iso_t = results[name]["iso"]["time_full_speed_s"]
+        ratio_cap[name] = round(results[name]["conformal_uncapped"]["time_full_speed_s"] / iso_t, 3) if iso_t > 0 else None
+    tot_cap = sum(results[n]["conformal_uncapped"]["time_full_speed_s"] for n in names)
+    ratio_cap["all"] = round(tot_cap / tot_i, 3) if tot_i > 0 else None
+    results["full_speed_ratio_conformal_uncapped_over_iso"] = ratio_cap
     results["setup"] = {
         "v_max_mps": V_MAX, "latency_s": LATENCY_S, "camera_hz": 1 / CAM_DT, "cycle_s": cfg.cycle_s,
         "interval_s": cfg.interval_s,
         "set_types": {k: {"predictor": set_model(v, models).name,
-                          "calibration": (c.name if (c := set_model(v, models).calibration) else None)}
+                          "calibration": (c.name if (c := set_model(v, models).calibration) else None),
+                          "iso_cap": set_model(v, models).iso_cap}
                       for k, v in SET_TYPES.items()},
         "scenes": {k: v.scene for k, v in SCENARIOS.items()},
         "either_model": cfg.either_model,
@@ -335,9 +352,12 @@ def main(argv: list[str] | None = None) -> int:
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
-    log.info("cycle wall p50 %.3f ms p99 %.3f ms (cpu p50 %.3f p99 %.3f); full-speed ratio conformal/iso %s; wrote %s",
-             results["cycle_ms"]["p50"], results["cycle_ms"]["p99"], results["cycle_ms"]["cpu_p50"],
-             results["cycle_ms"]["cpu_p99"], ratio, args.out)
+    log.info("cycle wall p50 %.3f ms p99 %.3f ms (cpu p50 %.3f p99 %.3f); full-speed ratio conformal/iso %s, "
+             "conformal_uncapped/iso %s; wrote %s", results["cycle_ms"]["p50"], results["cycle_ms"]["p99"],
+             results["cycle_ms"]["cpu_p50"], results["cycle_ms"]["cpu_p99"], ratio, ratio_cap, args.out)
+    for name in names:  # the set types side by side
+        log.info("%-15s %s", name, "  ".join(f"{k}: contacts {results[name][k]['contacts_at_speed']} full speed "
+                                             f"{results[name][k]['time_full_speed_s']:.2f} s" for k in (*SET_TYPES, CONTROL)))
     return 0
 
 

@@ -21,6 +21,9 @@ WIRE_VERSION = 1
 # A capture stamp before 2000-01-01 or more than this far in the future is not sane.
 EARLIEST_STAMP = 946_684_800.0
 MAX_FUTURE_S = 2.0
+# No cell is larger: a coordinate or radius beyond this is corrupt, and squaring one near 1e200 overflows to inf
+# and then NaN in a consumer's distance (a NaN clearance passes no "<=" check).
+MAX_EXTENT_M = 1e4
 PSD_TOL = 1e-9  # relative tolerance for symmetry / negative eigenvalues (scaled by the matrix norm)
 
 
@@ -70,6 +73,11 @@ def check_shape(name: str, a: np.ndarray, shape: tuple[int | None, ...]) -> None
 def check_finite(name: str, a: np.ndarray) -> None:
     if not np.isfinite(a).all():
         raise WireError("nonfinite", f"{name} contains NaN or Inf")
+
+
+def check_extent(name: str, a: np.ndarray) -> None:
+    if a.size and np.abs(a).max() > MAX_EXTENT_M:
+        raise WireError("schema", f"{name} has a value beyond {MAX_EXTENT_M:g} m")
 
 
 def check_psd(name: str, c: np.ndarray) -> None:
@@ -250,6 +258,7 @@ class Pose3D(Stamped):
         check_shape("covs", self.covs, (NUM_JOINTS, 3, 3))
         check_finite("joints", self.joints)
         check_finite("covs", self.covs)
+        check_extent("joints", self.joints)
         check_psd("covs", self.covs)
         if self.ood_score is not None and not math.isfinite(self.ood_score):
             raise WireError("nonfinite", "ood_score")
@@ -323,6 +332,7 @@ class MotionPrediction(Stamped):
         check_shape("covs", self.covs, (kp, NUM_JOINTS, 3, 3))
         check_shape("valid", self.valid, (kp,))
         check_finite("means", self.means)
+        check_extent("means", self.means)
         check_finite("covs", self.covs)
         check_psd("covs", self.covs)
         return self
@@ -367,10 +377,20 @@ class Occupancy(Stamped):
             check_finite(n, getattr(self, n))
         if s < 1 or self.t_offsets[0] != 0.0 or (np.diff(self.t_offsets) <= 0).any():
             raise WireError("schema", "t_offsets must start at 0 and increase strictly")
+        for n in ("centers", "radii", "part_radii"):
+            check_extent(n, getattr(self, n))
         if (self.radii < 0).any() or (self.part_radii < 0).any():
             raise WireError("schema", "negative radius")
         if p and ((self.part_joints < 0).any() or (self.part_joints >= NUM_JOINTS).any()):
             raise WireError("schema", "part_joints index out of range")
+        # A consumer may check the capsules alone, so they must hold every joint's ball: each joint ends a
+        # part, and a part's radius is at least its two joints' (shared.body.part_radii adds the thickness).
+        uncovered = sorted(set(range(NUM_JOINTS)) - set(self.part_joints.ravel().tolist()))
+        if uncovered:
+            raise WireError("schema", f"no body part covers joint(s) {uncovered}")
+        ends = np.maximum(self.radii[:, self.part_joints[:, 0]], self.radii[:, self.part_joints[:, 1]])
+        if (self.part_radii < ends - 1e-9).any():
+            raise WireError("schema", "a part's radius is smaller than one of its joints' balls")
         if self.epsilon is not None and not 0.0 < self.epsilon < 1.0:
             raise WireError("schema", "epsilon must be in (0, 1)")
         return self

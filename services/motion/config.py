@@ -18,8 +18,10 @@ from shared.config import CsvList
 _MODELS = Path(__file__).resolve().parents[2] / "models"
 DEFAULT_MODEL = _MODELS / "motion_deployment_j13.pt"
 # Session-level max-score sets: the plain max-score quantile under-covered the test subject (S5 per
-# window 98.80 %, a contact in one sprint seed); the session one held (99.23 % estimated inputs,
-# 99.61 % GT; no contact in any shield scenario or seed). bench/results/conformal*.json, shield.json.
+# window 98.80 %); the session one holds for its balls alone (99.52 % per window on S5, estimated and GT
+# inputs). The service's ISO cap (iso_cap, on) takes the ISO ball where smaller: 90.9 % (estimated) /
+# 84.7 % (GT) per window, about ISO 13855's own (bench/results/conformal*.json, rows iso_capped_*).
+# bench-shield: one contact at speed, sprint_2.5 seed 4 (2.5 m/s outruns v_max 2.0), capped or not.
 DEFAULT_CALIBRATION = _MODELS / "calibration_motion_deployment_j13_maxscore_session_eps0.01_estinputs.json"
 DEFAULT_SLU_BASIS = _MODELS / "slu_mot.pt"  # SLU_mot's basis for DEFAULT_MODEL (services/motion/slu_motion.py)
 from shared.reachability import DEPLOYMENT_SPEED
@@ -62,6 +64,11 @@ class MotionSettings(BaseSettings):
     meas_chi2_level: float = Field(0.99, gt=0.0, lt=1.0,
                                    description="measurement radius sqrt(chi2_3(level) lambda_max(cov))")
     meas_radius_min_m: float = Field(0.005, ge=0.0, description="floor of the measurement radius (m)")
+    iso_cap: bool = Field(True, description="conformal: take the ISO 13855 ball where it is smaller than the "
+                                            "conformal one; without it the huge balls of uncertain predictions "
+                                            "stop the robot for a person metres away, with it the window "
+                                            "coverage also needs the speed bound v_max, which fast limbs break "
+                                            "(make bench-conformal: iso_capped_* rows)")
     max_joint_var_m2: float = Field(1.0, gt=0.0,
                                     description="a pose with a joint variance above this is OOD (m^2)")
     max_pose_age_s: float = Field(0.2, gt=0.0, description="pose3d older than this (capture stamp) = stale")

@@ -20,7 +20,9 @@ import numpy as np
 
 from services.motion.iso13855 import SphereSets
 from shared.body import PART_JOINTS, PART_NAMES, part_radii
-from shared.messages import Occupancy
+from shared.messages import MAX_EXTENT_M, Occupancy
+
+MAX_SET_RADIUS_M = 0.1 * MAX_EXTENT_M  # a larger ball says nothing; its step falls back to ISO 13855 instead
 
 
 @runtime_checkable
@@ -56,13 +58,18 @@ class BuiltSets:
 
 
 def predicted_sets(iso: SphereSets, means: np.ndarray, covs: np.ndarray, model: RadiusModel,
-                   m_age: int = 0) -> BuiltSets:
-    """Conformal mode: steps 1..K_P from M where M and its radii are finite, else the ISO step; each
-    joint and step takes the ISO ball instead where that is the smaller one.
+                   m_age: int = 0, *, iso_cap: bool = False, grow_m: float = 0.0) -> BuiltSets:
+    """Conformal mode: steps 1..K_P from M where M and its radii are finite, else the ISO step; with
+    ``iso_cap`` each joint and step takes the ISO ball instead where that is the smaller one.
+
+    The cap keeps the 1 - eps guarantee only where the speed bound holds, and people break it (H36M S5 walking:
+    ankles at 3 m/s against v_max 2 m/s). The service caps by default (its ``iso_cap``) for availability;
+    ``make bench-conformal`` measures both (rows ``iso_capped_*``).
 
     After ``m_age`` shifts, slot k of M is the prediction made m_age ticks ago for horizon index
     k + m_age, so its radius uses that index's calibration (alpha[k + m_age]), not alpha[k]: the set is
-    the one that was calibrated for that prediction."""
+    the one that was calibrated for that prediction. ``grow_m`` is added to those radii: v_max times how far
+    the slots' times are from the times they are published for (MotionService.slot_slip)."""
     k = means.shape[0]
     if iso.t_offsets.shape[0] != k + 1:
         raise ValueError(f"ISO sets have {iso.t_offsets.shape[0]} steps, M has {k} (+1 for now)")
@@ -78,17 +85,18 @@ def predicted_sets(iso: SphereSets, means: np.ndarray, covs: np.ndarray, model: 
         r_orig = np.asarray(model.radii(orig), dtype=np.float64)
     r = np.full((k,) + r_orig.shape[1:], np.nan)
     r[:k - n] = r_orig[n:]
-    ok = finite_m & np.isfinite(r).all(axis=1) & (r >= 0).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        ok = finite_m & np.isfinite(r).all(axis=1) & (r >= 0).all(axis=1) & (r + grow_m <= MAX_SET_RADIUS_M).all(axis=1)
     centers, radii, valid = iso.centers.copy(), iso.radii.copy(), iso.valid.copy()
     centers[1:][ok] = means[ok]
-    radii[1:][ok] = r[ok]
+    radii[1:][ok] = r[ok] + grow_m
     valid[1:][ok] = True
-    # Cap at the ISO 13855 ball where that is smaller (e.g. a prediction from a window full of held
-    # frames has huge covariances). Sound under the speed bound the time-continuous extension already
-    # assumes: P(miss) <= eps + P(speed bound violated).
-    cap = ok[:, None] & iso.valid[1:, None] & (iso.radii[1:] < radii[1:])
-    centers[1:][cap] = iso.centers[1:][cap]
-    radii[1:][cap] = iso.radii[1:][cap]
+    if iso_cap:
+        # Cap at the ISO 13855 ball where that is smaller (e.g. a prediction from a window full of held
+        # frames has huge covariances): P(miss) <= eps + P(speed bound violated), no longer eps alone.
+        cap = ok[:, None] & iso.valid[1:, None] & (iso.radii[1:] < radii[1:])
+        centers[1:][cap] = iso.centers[1:][cap]
+        radii[1:][cap] = iso.radii[1:][cap]
     return BuiltSets(SphereSets(iso.t_offsets, centers, radii, valid), fallback=bool((~ok).any()))
 
 

@@ -34,6 +34,7 @@ import numpy as np
 
 from services.motion.predictor import Predictor
 from shared.joints import NUM_JOINTS
+from shared.messages import MAX_EXTENT_M
 
 # SLU_mot hook: (H poses [K_I, J, 3], H covs [K_I, J, 3, 3]) -> OOD score (larger = more OOD).
 MotionOODScore = Callable[[np.ndarray, np.ndarray], float]
@@ -189,7 +190,8 @@ class Algorithm1:
         if means.shape != nan_m.shape or pcovs.shape != nan_c.shape:
             raise ValueError(f"predictor {self.predictor.name} returned {means.shape}/{pcovs.shape}, "
                              f"expected {nan_m.shape}/{nan_c.shape}")
-        finite = bool(np.isfinite(means).all() and np.isfinite(pcovs).all())
+        # means beyond any cell are as unusable as NaN (and the wire refuses them: shared.messages.MAX_EXTENT_M)
+        finite = bool(np.isfinite(means).all() and np.isfinite(pcovs).all() and np.abs(means).max() <= MAX_EXTENT_M)
         return means, pcovs, finite
 
     def _result(self, valid: bool, *, predicted: bool, accepted: bool, ood: bool, score: float | None,

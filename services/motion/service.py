@@ -137,6 +137,8 @@ class Track:
     last_pose_stamp: float = -math.inf  # capture stamp of the last pose3d of any kind
     expires: bool = True  # tracks found via '*' expire; configured ids persist
     monitor: ConformalMonitor | None = None  # conformal mode: the online drift monitor of its sets
+    accept_stamp: float | None = None  # capture stamp of the tick whose prediction M holds
+    off_grid_logged: bool = False
 
 
 @dataclass
@@ -230,8 +232,9 @@ class MotionService:
     def on_roster(self, rec: Received[Roster]) -> None:
         """Relay a pose2d roster, unless several pose2d instances publish rosters: each covers only the people
         it tracks, so one instance's roster would delete the other's people here and tell the shield the cell
-        is empty while they stand in it. Then nothing is relayed (the shield stops on an empty cell, as
-        without rosters) until one instance has been alone for :data:`ROSTER_PRODUCERS_WINDOW_S`."""
+        is empty while they stand in it. Then nothing is relayed (a shield that had rosters stops, reason
+        ``roster``; one that never had any stops on an empty cell) until one instance has been alone for
+        :data:`ROSTER_PRODUCERS_WINDOW_S`."""
         producer = keys.chunk(rec.key, 3)
         self.roster_producers[producer] = rec.t_rx_mono
         active = sorted(p for p, t in self.roster_producers.items() if rec.t_rx_mono - t <= ROSTER_PRODUCERS_WINDOW_S)
@@ -332,12 +335,29 @@ class MotionService:
                 self.counters.inc("watchdog.skipped")
                 track.deadline = now + self.s.dt
 
+    def slot_slip(self, track: Track, stamp: float, m_age: int) -> float:
+        """How far (s) a shifted prediction's slots are from the times they are published for: M moves one
+        slot per tick, but the ticks' capture stamps need not be exactly ``dt`` apart (jitter, or cameras at
+        another rate than ``rate_hz``). The sets grow by v_max times this, as between steps."""
+        if m_age == 0 or track.accept_stamp is None:
+            return 0.0
+        slip = abs(stamp - track.accept_stamp - m_age * self.s.dt)
+        if slip > 0.5 * self.s.dt:
+            self.counters.inc("timing.off_grid")
+            if not track.off_grid_logged:
+                track.off_grid_logged = True
+                self.log.warning("human %s: pose3d stamps %.0f ms off the %.0f Hz tick grid after %d shifts; "
+                                 "do the cameras run at rate_hz?", track.human, 1e3 * slip, self.s.rate_hz, m_age)
+        return slip
+
     # ------------------------------------------------------------------ one tick
     def tick(self, track: Track, stamp: float, pose: np.ndarray | None, cov: np.ndarray | None,
              valid: bool, t_rx_mono: float | None, publish: bool = True, missing: bool = False) -> StepResult:
         t0 = time.monotonic()
         res = track.alg.step(pose, cov, valid)
         track.last_stamp = stamp
+        if res.accepted:
+            track.accept_stamp = stamp
         self.counters.inc("ticks")
         self.counters.inc("ticks.accepted" if res.accepted else "ticks.shifted" if res.predicted else "ticks.filling")
         if res.predicted and res.motion_ood:
@@ -347,7 +367,9 @@ class MotionService:
         iso = self.iso.sets(stamp, track.anchor, NUM_JOINTS)
         epsilon, cal_id, fallback, sets = None, "", False, iso
         if self.radius_model is not None:
-            built = predicted_sets(iso, res.means, res.covs, self.radius_model, res.m_age)
+            slip = self.slot_slip(track, stamp, res.m_age)
+            built = predicted_sets(iso, res.means, res.covs, self.radius_model, res.m_age, iso_cap=self.s.iso_cap,
+                                   grow_m=self.s.v_max * slip)
             sets, fallback = built.sets, built.fallback
             epsilon, cal_id = self.radius_model.epsilon, self.radius_model.calibration_id
         flags = [keys.INPUT_MISSING] if missing else []

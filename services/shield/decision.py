@@ -10,9 +10,11 @@ sound (ISO 13855 growth from the last valid pose) and are used, but never give C
 state is the worst over persons; a lost producer is STOP; no occupancy at all is STOP too, unless the
 producer's fresh roster says the cameras saw nobody (:func:`cell_empty`): then the robot may run at full
 speed. A person that fresh roster names without an occupancy here is STOP, and so is a cell one of whose
-cameras that roster calls blind (:func:`roster_verdicts`)."""
+cameras that roster calls blind (:func:`roster_verdicts`), or whose producer's rosters stopped being
+trusted (:func:`roster_lost`)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,16 +79,18 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
         return Verdict("STOP", "rejected", f"newest occupancy on {s.key} was invalid", **base)
     if age < -cfg.max_future_s:
         return Verdict("STOP", "future_stamp", f"capture stamp {-age:.3f} s ahead of the shield clock", **base)
+    # What the message says before how old it is: an untrusted message stays untrusted once it ages, so the
+    # worst-case policy never grows a set from it (it grows only after 'stale' / 'watchdog').
+    if INPUT_MISSING in occ.flags:
+        return Verdict("STOP", "input_missing", "motion got no pose for this tick (upstream silent)", **base)
+    if occ.ood and not occ.fallback:
+        return Verdict("STOP", "ood", "OOD occupancy without fallback sets", **base)
     silent = now_mono - rec.t_rx_mono
     if silent > cfg.watchdog_s:
         return Verdict("STOP", "watchdog", f"no occupancy for {silent:.3f} s > {cfg.watchdog_s} s", **base)
     h = HumanSet.from_occupancy(occ, cfg.base_pose())
     if age > cfg.max_data_age_s or age > h.horizon_s:
         return Verdict("STOP", "stale", f"data age {age:.3f} s > {min(cfg.max_data_age_s, h.horizon_s):.3f} s", **base)
-    if INPUT_MISSING in occ.flags:
-        return Verdict("STOP", "input_missing", "motion got no pose for this tick (upstream silent)", **base)
-    if occ.ood and not occ.fallback:
-        return Verdict("STOP", "ood", "OOD occupancy without fallback sets", **base)
     cap: ShieldState = "SLOW" if (occ.ood or occ.fallback) else "CONTINUE"
     return Trusted(s.human, h, max(age, 0.0), max(cfg.v_human, h.v_max), cap, occ.stamp, occ.mode)
 
@@ -120,8 +124,29 @@ def roster_verdicts(roster: RosterState | None, streams: list[StreamState], now:
     names who has no occupancy here, and a camera it calls blind."""
     rec = trusted_roster(roster, now, now_mono, cfg)
     if rec is None:
-        return []
+        why = roster_lost(roster, now, now_mono, cfg)
+        return [] if why is None else [Verdict("STOP", "roster", why)]
     return unset_humans(rec, streams) + blind_views(rec)
+
+
+def roster_lost(roster: RosterState | None, now: float, now_mono: float, cfg: ShieldSettings) -> str | None:
+    """Why a producer that sends rosters gives no trusted one now (None: it never sent one, the roster-less
+    operation, or only invalid ones more than ``reject_hold_s`` ago). Its newest roster may have named someone
+    without sets or a blind camera, so the people's own sets cannot run the robot meanwhile."""
+    if roster is None:
+        return None
+    rejected = roster.last_reject_mono
+    if roster.rec is None:
+        if rejected is not None and now_mono - rejected <= cfg.reject_hold_s:
+            return "only invalid rosters received"
+        return None
+    rec = roster.rec
+    if rejected is not None and rejected >= rec.t_rx_mono:
+        return "the newest roster was invalid"
+    silent = now_mono - rec.t_rx_mono
+    if silent > cfg.watchdog_s:
+        return f"no roster for {silent:.3f} s > {cfg.watchdog_s} s"
+    return f"roster of {rec.msg.stamp:.3f} is {now - rec.msg.stamp:.3f} s old"
 
 
 def blind_views(rec: Received[Roster]) -> list[Verdict]:
@@ -158,8 +183,9 @@ def assess_stream(s: StreamState, now: float, now_mono: float, robot: RobotCapsu
         return t
     base: dict[str, Any] = dict(human=t.human, data_age_s=now - t.data_stamp, data_stamp=t.data_stamp)
     sep = min_separation(t.set, robot, t.age, t.age + cfg.reaction_time_s + cfg.stopping_time_s, t.v)
-    if sep is None:
-        return Verdict("STOP", "invalid", "no valid occupancy step covers the current time", **base)
+    if sep is None or not math.isfinite(sep.clearance):
+        return Verdict("STOP", "invalid", "no valid occupancy step covers the current time" if sep is None else
+                       f"clearance {sep.clearance} ({sep.part} - link {sep.link})", **base)
     where = f"clearance {sep.clearance:.3f} m ({sep.part} - link {sep.link})"
     if sep.clearance <= cfg.stop_distance_m:
         return Verdict("STOP", "near", where, clearance_m=sep.clearance, **base)
@@ -209,6 +235,7 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
     Result plan None means: keep executing the last verified plan."""
     trusted: list[Trusted] = []
     failures: list[Verdict] = []
+    unreplaced: list[Verdict] = []  # failures no worst-case set stands in for
     ages: list[float] = []
     for s in streams:
         t = check_trust(s, now, now_mono, cfg)
@@ -227,31 +254,41 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
         if cfg.degraded_policy == "worst_case" and t.reason in WORST_CASE_REASONS and s.rec is not None:
             h = HumanSet.from_occupancy(s.rec.msg, cfg.base_pose()).worst_case()
             trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
-    failures += roster_verdicts(roster, streams, now, now_mono, cfg)
+        else:  # e.g. a key that only ever carried rejected messages: no pose to grow from
+            unreplaced.append(t)
+    roster_stops = roster_verdicts(roster, streams, now, now_mono, cfg)
+    failures += roster_stops
+    unreplaced += roster_stops
     summary: dict[str, Any] = dict(data_age_s=max(ages) if ages else None,
                                    data_stamp=min((t.data_stamp for t in trusted), default=0.0))
     if not trusted and not failures:
         if (producer_alive or not cfg.require_producer) and cell_empty(roster, now, now_mono, cfg):
             res = failsafe.cycle(state, [], max_level=1.0)  # nobody to verify against: the fastest candidate
-            return _empty_verdict(roster, now), res  # type: ignore[arg-type]
+            if res.plan is not None and res.level >= 1.0:
+                return _empty_verdict(roster, now), res  # type: ignore[arg-type]
+            return plan_verdict(res, "CONTINUE", summary), res  # speed_levels without 1: at most SLOW
         return Verdict("STOP", "no_data", "no occupancy received", **summary), None
-    if failures and (cfg.degraded_policy == "stop" or not trusted or
-                     any(f.reason not in WORST_CASE_REASONS for f in failures)):
-        f = failures[0]
+    if failures and (cfg.degraded_policy == "stop" or not trusted or unreplaced):
+        f = unreplaced[0] if unreplaced else failures[0]
         return Verdict("STOP", f.reason, f.detail + "; braking on the last verified plan", f.human, **summary), None
     cap = "SLOW" if failures or any(t.cap == "SLOW" for t in trusted) else "CONTINUE"
     humans = [TrackedHuman(t.set, t.age + cfg.transport_s, t.v,
                            t.set.worst_case() if cfg.either_model and t.mode == "conformal" else None)
               for t in trusted]
     res = failsafe.cycle(state, humans, max_level=1.0 if cap == "CONTINUE" else cfg.slow_override)
+    return plan_verdict(res, cap, summary), res
+
+
+def plan_verdict(res: CycleResult, cap: str, summary: dict[str, Any]) -> Verdict:
+    """The verdict a failsafe cycle's result allows: CONTINUE only for a verified full-speed plan."""
     v: dict[str, Any] = dict(clearance_m=res.clearance_m, **summary)
     if res.plan is None:
         if res.checked == 0:
-            return Verdict("STOP", "invalid", "no valid occupancy step covers the plan; braking on the last verified plan", **v), res
-        return Verdict("STOP", "unverified", "no candidate verified; braking on the last verified plan", **v), res
+            return Verdict("STOP", "invalid", "no valid occupancy step covers the plan; braking on the last verified plan", **v)
+        return Verdict("STOP", "unverified", "no candidate verified; braking on the last verified plan", **v)
     if res.level >= 1.0:
-        return Verdict("CONTINUE", "verified", "full speed verified to standstill", **v), res
+        return Verdict("CONTINUE", "verified", "full speed verified to standstill", **v)
     if res.level > 0.0:
         why = "fallback sets" if cap == "SLOW" else "faster candidates not verified"
-        return Verdict("SLOW", "verified_slow", f"speed {res.level:.2f} verified ({why})", **v), res
-    return Verdict("STOP", "braking", "braking plan verified", **v), res
+        return Verdict("SLOW", "verified_slow", f"speed {res.level:.2f} verified ({why})", **v)
+    return Verdict("STOP", "braking", "braking plan verified", **v)

@@ -157,8 +157,18 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
             start = time.monotonic()
             now = time.time()
             streams = inbox.streams()
-            tick = mode.tick(streams, now, start, alive.service_alive(cfg.producer_service), (n - n_prev) * cfg.cycle_s,
-                             rosters.state())
+            try:
+                tick = mode.tick(streams, now, start, alive.service_alive(cfg.producer_service),
+                                 (n - n_prev) * cfg.cycle_s, rosters.state())
+            except Exception as exc:  # a bug must not end the commands: STOP, say why, keep cycling
+                if last_tick is None:
+                    raise
+                counters.inc("cycle.error")
+                if counters.get("cycle.error") % 100 == 1:  # the first, then every 100th (a bug repeats each cycle)
+                    log.exception("cycle %d failed (STOP, braking on the last verified plan; %d so far): %s", n,
+                                  counters.get("cycle.error"), exc)
+                tick = Tick(Verdict("STOP", "cycle_error", f"{type(exc).__name__}; braking on the last verified plan"),
+                            0.0, last_tick.plan_t, last_tick.plan_q, last_tick.capsules)
             n_prev = n
             verdict = tick.verdict
             pub_cmd.put(encode(make_command(cfg, n, now, tick)))

@@ -10,6 +10,7 @@ from services.camera.rig import calibration, sim_rig
 from services.camera.simulation import build_scene
 from services.camera.simulation.truth import sim_truth
 from shared import keys
+from shared.body import PART_JOINTS, PART_NAMES, part_radii
 from shared.codec import encode
 from shared.messages import Frame, Occupancy, Pose3D, ShieldStatus
 from tools.render_run import PANEL, POSE_COL, SIDE, STATE_COL, TOP, VIEW, Collector, Snapshot, render_composite
@@ -29,7 +30,8 @@ def messages() -> Snapshot:
     occ = Occupancy(seq=3, stamp=NOW, human="h0", mode="iso13855", model_id="cv", v_max=1.6,
                     t_offsets=np.arange(k + 1) * 0.1, centers=np.repeat(joints[None], k + 1, 0),
                     radii=np.tile(0.05 + 0.16 * np.arange(k + 1)[:, None], (1, 13)), valid=np.ones(k + 1, bool),
-                    parts=[], part_joints=np.zeros((0, 2), np.int64), part_radii=np.zeros((k + 1, 0)))
+                    parts=PART_NAMES, part_joints=PART_JOINTS,
+                    part_radii=part_radii(np.tile(0.05 + 0.16 * np.arange(k + 1)[:, None], (1, 13))))
     status = ShieldStatus(seq=1, stamp=NOW, robot="panda", state="STOP", reason="test", data_age_s=0.05,
                           min_separation_m=0.3, link_a=np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.8]]),
                           link_b=np.array([[0.0, 0.0, 0.8], [0.5, 0.0, 0.8]]), link_r=np.array([0.1, 0.08]),

@@ -122,6 +122,36 @@ def occupancy(**kw):
     return Occupancy(**base)
 
 
+def test_occupancy_capsules_must_hold_every_joint_ball():
+    """A shield may check the part capsules alone: a message with no parts, a joint no part covers, or a
+    part thinner than its joints' balls would hide a person (or part of one) from it."""
+    ok = occupancy()
+    assert decode(Occupancy, encode(ok)).parts == PART_NAMES
+    no_wrist = [i for i, (a, b) in enumerate(PART_JOINTS.tolist()) if 6 not in (a, b)]  # r_wrist: index 6
+    thin = np.full((11, len(PART_NAMES)), 0.2)
+    thin[3, 0] = 0.05  # below the 0.1 m joint balls
+    for bad in (dict(parts=[], part_joints=encode_array(np.zeros((0, 2), np.int64)),
+                     part_radii=encode_array(np.zeros((11, 0)))),
+                dict(parts=[PART_NAMES[i] for i in no_wrist], part_joints=encode_array(PART_JOINTS[no_wrist]),
+                     part_radii=encode_array(np.full((11, len(no_wrist)), 0.2))),
+                dict(part_radii=encode_array(thin))):
+        with pytest.raises(WireError) as err:
+            decode(Occupancy, _tamper(ok, **bad))
+        assert err.value.reason == "schema", bad
+
+
+@pytest.mark.parametrize("field, shape", [("centers", (11, 13, 3)), ("radii", (11, 13))])
+def test_no_coordinate_or_radius_beyond_any_cell(field, shape):
+    """A finite 1e200 squares to inf in a distance and then to NaN, which passes no '<=' check."""
+    a = np.zeros(shape) if field == "centers" else np.full(shape, 0.1)
+    a.flat[5] = 1e200
+    with pytest.raises(WireError) as err:
+        decode(Occupancy, _tamper(occupancy(), **{field: encode_array(a)}))
+    assert err.value.reason == "schema"
+    with pytest.raises(WireError):
+        decode(Pose3D, _tamper(pose(), joints=encode_array(np.full((13, 3), 2e4))))
+
+
 def test_occupancy_round_trip_and_checks():
     o = occupancy()
     q = decode(Occupancy, encode(o))

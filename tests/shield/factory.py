@@ -48,10 +48,14 @@ def pole_occupancy(x: float, r0: float, *, stamp: float, v_max: float, valid: np
     centers[:, :, 0] = x
     centers[:, 1, 2] = 2.0
     radii = iso13855_radii(T_OFFSETS, np.full(NUM_JOINTS, r0), v_max)
+    # every other joint sits at the pole's foot, in a ball of its own inside the pole (the wire wants every
+    # joint covered by a part), so the pole alone sets the clearance
+    parts = ["pole"] + [f"foot_{j}" for j in range(2, NUM_JOINTS)]
+    joints = np.array([[0, 1]] + [[j, j] for j in range(2, NUM_JOINTS)])
     return Occupancy(
         seq=0, stamp=stamp, human="pole", mode="iso13855", model_id="test", v_max=v_max, t_offsets=T_OFFSETS,
         centers=centers, radii=radii, valid=np.ones(STEPS + 1, bool) if valid is None else valid,
-        parts=["pole"], part_joints=np.array([[0, 1]]), part_radii=radii[:, :1].copy())
+        parts=parts, part_joints=joints, part_radii=radii[:, [0] * len(parts)].copy())
 
 
 def stream(occ: Occupancy | None, *, t_rx_mono: float, reject_mono: float | None = None, human: str = "h0") -> StreamState:

@@ -193,10 +193,38 @@ def test_untrusted_inputs_stop_and_worst_case_policy_never_continues():
     # OOD without fallback sets is not a valid pose to grow from: STOP in either policy
     ood = stream(person_occupancy(3.5, stamp=now - 0.05, ood=True), t_rx_mono=10.0)
     assert decide_verified([ood], now, 10.0, True, FS, MOVING, wc)[0].state == "STOP"
+    # ... nor once it has gone quiet: what a message says is checked before how old it is
+    quiet = stream(person_occupancy(3.5, stamp=now - 0.05, ood=True), t_rx_mono=10.0 - wc.watchdog_s - 0.01)
+    v, _ = decide_verified([quiet], now, 10.0, True, FS, MOVING, wc)
+    assert v.state == "STOP" and v.reason == "ood"
+    # a person whose key only carried invalid messages has no pose to grow from: STOP, whoever else is clear
+    only_rejected = stream(None, t_rx_mono=0.0, reject_mono=10.0 - 0.01, human="h1")
+    v, res = decide_verified([fresh, only_rejected], now, 10.0, True, FS, MOVING, wc)
+    assert v.state == "STOP" and v.reason == "rejected" and v.human == "h1" and res is None
     # fallback sets are used but capped at SLOW
     fb = stream(person_occupancy(3.5, stamp=now - 0.05, ood=True, fallback=True), t_rx_mono=10.0)
     v, res = decide_verified([fb], now, 10.0, True, FS, MOVING, CFG)
     assert v.state == "SLOW" and res.level <= CFG.slow_override
+
+
+def test_speed_levels_below_full_speed_never_say_continue():
+    """A robot capped below full speed (no level 1) runs an empty cell at its top level as SLOW: a CONTINUE
+    command must carry override 1, so saying CONTINUE there once made the command unbuildable."""
+    from services.shield.inputs import RosterState
+    from services.shield.service import PandaMode, make_command
+    from shared import keys
+    from shared.codec import decode, encode
+    from shared.inbox import Received
+    from shared.messages import Roster, ShieldCommand
+
+    cfg = ShieldSettings(speed_levels=["0.8", "0.4", "0"])
+    mode = PandaMode(cfg)
+    now = time.time()
+    empty = Roster(seq=1, stamp=now - 0.02, humans=[], unaccounted=0, source="test")
+    for _ in range(5):
+        tick = mode.tick([], now, 10.0, True, cfg.cycle_s, RosterState(Received(keys.OCCUPANCY_ROSTER, empty, now, 10.0), None))
+        cmd = decode(ShieldCommand, encode(make_command(cfg, 1, now, tick)))
+        assert cmd.state == "SLOW" and cmd.speed_override == pytest.approx(0.8)
 
 
 def test_panda_mode_command_carries_the_verified_plan_to_standstill():

@@ -49,22 +49,22 @@ def test_fresh_empty_roster_lets_the_robot_run_at_full_speed():
     assert 0.0 < v2.data_age_s < 0.1 and v2.data_stamp > 0
 
 
-@pytest.mark.parametrize("why, r, alive", [
-    ("no roster", None, True),
-    ("someone in it", roster(humans=["h3"]), True),
-    ("a detection nobody accounts for", roster(unaccounted=1), True),
-    ("capture too old", roster(age=CFG.max_data_age_s + 0.01), True),
-    ("capture ahead of the clock", roster(age=-CFG.max_future_s - 0.05), True),
-    ("no roster for longer than the watchdog", roster(rx_ago=CFG.watchdog_s + 0.01), True),
-    ("newest roster rejected", roster(reject_ago=0.0), True),
-    ("producer lost", roster(), False),
-    ("a camera that cannot see", roster(blind={"cam1": "low_contrast"}), True),
+# Rosters are built when the test runs (lambdas), not at collection: their age is part of what is tested.
+@pytest.mark.parametrize("why, r, alive, reason", [
+    ("no roster", lambda: None, True, "no_data"),
+    ("someone in it", lambda: roster(humans=["h3"]), True, "unset"),  # h3 is named but has no occupancy
+    ("a detection nobody accounts for", lambda: roster(unaccounted=1), True, "no_data"),
+    ("capture too old", lambda: roster(age=CFG.max_data_age_s + 0.01), True, "roster"),
+    ("capture ahead of the clock", lambda: roster(age=-CFG.max_future_s - 0.05), True, "roster"),
+    ("no roster for longer than the watchdog", lambda: roster(rx_ago=CFG.watchdog_s + 0.01), True, "roster"),
+    ("newest roster rejected", lambda: roster(reject_ago=0.0), True, "roster"),
+    ("producer lost", lambda: roster(), False, "no_data"),
+    ("a camera that cannot see", lambda: roster(blind={"cam1": "low_contrast"}), True, "blind_view"),
 ])
-def test_anything_short_of_a_fresh_empty_roster_stops(why, r, alive):
-    v1, v2, res = both([], r, alive)
+def test_anything_short_of_a_fresh_empty_roster_stops(why, r, alive, reason):
+    v1, v2, res = both([], r(), alive)
     assert v1.state == v2.state == "STOP", why
-    expected = ("no_data", "producer_lost", "unset", "blind_view")  # unset: the roster names h3, who has no occupancy
-    assert v1.reason in expected and v2.reason in expected, why
+    assert v1.reason == v2.reason == reason, (why, v1, v2)
 
 
 def test_an_empty_roster_never_overrides_an_occupancy():
@@ -127,19 +127,33 @@ def test_only_valid_messages_count_as_a_set():
     assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "unset"
 
 
-@pytest.mark.parametrize("why, r", [
-    ("no roster", None),
-    ("capture too old", roster(age=CFG.max_data_age_s + 0.01, humans=["h0", "h1"])),
-    ("no roster for longer than the watchdog", roster(rx_ago=CFG.watchdog_s + 0.01, humans=["h0", "h1"])),
-    ("newest roster rejected", roster(reject_ago=0.0, humans=["h0", "h1"])),
-])
-def test_an_untrusted_roster_adds_nobody(why, r):
-    """Rosters are optional (a producer without them works as before); one that fails the trust checks
-    says nothing about who is missing."""
+def test_without_rosters_the_sets_decide():
+    """Rosters are optional: a producer that never sent one works as before, and so does one whose only
+    rosters were invalid longer than reject_hold_s ago."""
     now = time.time()
     far = stream(person_occupancy(3.0, stamp=now - 0.03, human="h0"), t_rx_mono=MONO - 0.01)
-    v1, v2, _ = both([far], r)
-    assert v1.state == v2.state == "CONTINUE", why
+    for r in (None, RosterState(None, MONO - CFG.reject_hold_s - 0.01)):
+        v1, v2, _ = both([far], r)
+        assert v1.state == v2.state == "CONTINUE", r
+    v1, v2, _ = both([far], RosterState(None, MONO - 0.01))  # invalid rosters only, just now: STOP a while
+    assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "roster"
+
+
+@pytest.mark.parametrize("why, r", [
+    ("capture too old", lambda: roster(age=CFG.max_data_age_s + 0.01, humans=["h0", "h1"])),
+    ("no roster for longer than the watchdog", lambda: roster(rx_ago=CFG.watchdog_s + 0.01, humans=["h0", "h1"])),
+    ("newest roster rejected", lambda: roster(reject_ago=0.0, humans=["h0", "h1"])),
+])
+def test_a_roster_lost_stops_whoever_else_is_clear(why, r):
+    """The newest roster is missing (invalid, late, silent): it may have named someone without sets (here
+    h1) or a blind camera, so h0's clear sets do not run the robot until a trusted roster comes again."""
+    now = time.time()
+    far = stream(person_occupancy(3.0, stamp=now - 0.03, human="h0"), t_rx_mono=MONO - 0.01)
+    v1, v2, res = both([far], r())
+    assert v1.state == v2.state == "STOP" and v1.reason == v2.reason == "roster", (why, v1, v2)
+    assert res is None  # braking on the last verified plan
+    v1, v2, _ = both([far], roster(humans=["h0"]))
+    assert v1.state == v2.state == "CONTINUE"
 
 
 def test_a_person_deleted_after_the_roster_arrived_has_left():
