@@ -40,7 +40,8 @@ class ConstantVelocityPredictor:
         t = k * dt
         self.process_var = accel_psd * t**3 / 3.0  # [K_P] m^2 per axis
 
-    def predict(self, poses: np.ndarray, covs: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, poses: np.ndarray, covs: np.ndarray | None,
+                valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # valid: unused
         p = np.asarray(poses, dtype=np.float64)[-self.window:]
         j = p.shape[1]
         c = (np.zeros((self.window, j, 3, 3)) if covs is None

@@ -71,8 +71,10 @@ class LearnedPredictor:
             mean, sig = self._module(p, c, v)
         return mean.numpy().astype(np.float64), sig.numpy().astype(np.float64)
 
-    def predict(self, poses: np.ndarray, covs: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """One window: metres, world frame; returns (means [K_P,J,3], covs [K_P,J,3,3]) float64."""
+    def predict(self, poses: np.ndarray, covs: np.ndarray | None,
+                valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One window: metres, world frame; returns (means [K_P,J,3], covs [K_P,J,3,3]) float64. ``valid``:
+        the frames' validity flags, as in training and calibration (held frames 0), None = all valid."""
         shape = (self.k_in, self.num_joints, 3)
         if poses.shape != shape:
             raise ModelInputError(f"poses must be {shape}, got {poses.shape}")
@@ -84,7 +86,9 @@ class LearnedPredictor:
             if not np.isfinite(covs).all():
                 raise ModelInputError("covs contain NaN/Inf")
             covs = covs[None]
-        mean, sig = self.predict_batch(poses[None], covs)
+        if valid is not None and np.shape(valid) != (self.k_in,):
+            raise ModelInputError(f"valid must be ({self.k_in},), got {np.shape(valid)}")
+        mean, sig = self.predict_batch(poses[None], covs, None if valid is None else np.asarray(valid)[None])
         return mean[0], sig[0]
 
 

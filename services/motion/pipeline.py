@@ -182,7 +182,7 @@ class Algorithm1:
         nan_m = np.full((self.k_pred, self.num_joints, 3), np.nan)
         nan_c = np.full((self.k_pred, self.num_joints, 3, 3), np.nan)
         try:
-            means, pcovs = self.predictor.predict(poses, covs)
+            means, pcovs = self.predictor.predict(poses, covs, self.v.copy())
         except ValueError:
             return nan_m, nan_c, False
         means = np.asarray(means, dtype=np.float64)

@@ -14,7 +14,8 @@ import numpy as np
 class Predictor(Protocol):
     """Maps K_I past poses (+ covariances) to K_P future means and covariances.
 
-    Units: metres, world frame; poses [K_I, J, 3]; covs [K_I, J, 3, 3] or None;
+    Units: metres, world frame; poses [K_I, J, 3]; covs [K_I, J, 3, 3] or None; valid [K_I] bool or None
+    (Algorithm 1's v: False for a frame filled in, not measured; None = all measured);
     returns (means [K_P, J, 3], covs [K_P, J, 3, 3]), both float64, covs SPD.
     """
 
@@ -24,5 +25,5 @@ class Predictor(Protocol):
     dt: float
 
     def predict(
-        self, poses: np.ndarray, covs: np.ndarray | None
+        self, poses: np.ndarray, covs: np.ndarray | None, valid: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]: ...

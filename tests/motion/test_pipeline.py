@@ -25,7 +25,7 @@ class TagPredictor:
     def __init__(self) -> None:
         self.calls: list[np.ndarray] = []
 
-    def predict(self, poses, covs):
+    def predict(self, poses, covs, valid=None):
         self.calls.append(poses.copy())
         step = np.array([[10.0, 0, 0]]) * np.arange(1, 3)[:, None, None]
         return poses[-1][None] + step, covs[-1][None] + np.arange(1, 3)[:, None, None, None] * I3
@@ -111,12 +111,12 @@ def test_valid_flag_with_nan_pose_is_ood():
 
 def test_non_finite_or_refused_prediction_is_not_accepted():
     class Refusing(TagPredictor):
-        def predict(self, poses, covs):
+        def predict(self, poses, covs, valid=None):
             raise ValueError("bad input")
 
     class NanPredictor(TagPredictor):
-        def predict(self, poses, covs):
-            m, c = super().predict(poses, covs)
+        def predict(self, poses, covs, valid=None):
+            m, c = super().predict(poses, covs, valid)
             m[1] = np.nan
             return m, c
 

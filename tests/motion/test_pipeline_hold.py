@@ -22,7 +22,7 @@ class NanPropagatingPredictor:
     name = "nanprop"
     k_in, k_pred, dt = 3, 2, 0.04
 
-    def predict(self, poses, covs):
+    def predict(self, poses, covs, valid=None):
         step = np.array([[10.0, 0, 0]]) * np.arange(1, 3)[:, None, None]
         means = poses[-1][None] + step
         c = covs[-1][None] + np.arange(1, 3)[:, None, None, None] * I3
@@ -73,3 +73,21 @@ def test_hold_needs_a_finite_pose_and_positive_cov():
     assert math.isnan(alg.h_poses[-1][0, 0]) and alg.held == 0
     with pytest.raises(ValueError):
         Algorithm1(NanPropagatingPredictor(), n_req=1, num_joints=1, hold_cov_m2=0.0)
+
+
+def test_the_predictor_sees_which_frames_were_held():
+    """The learned model is trained and calibrated with held frames flagged 0 (training/estimated_inputs.py,
+    bench_conformal): Algorithm 1 hands it the same flags, not a window of ones."""
+    seen = []
+
+    class Recording(NanPropagatingPredictor):
+        def predict(self, poses, covs, valid=None):
+            seen.append(None if valid is None else np.asarray(valid).copy())
+            return super().predict(poses, covs, valid)
+
+    alg = Algorithm1(Recording(), n_req=1, num_joints=1, hold_last_pose=True, hold_cov_m2=1.0)
+    pose, cov = np.zeros((1, 3)), np.tile(1e-4 * I3, (1, 1, 1))
+    for _ in range(3):
+        alg.step(pose, cov, True)
+    alg.step(None, None, False)  # M[0] is fed back (line 10): not a measurement
+    assert seen[0].tolist() == [True, True, True] and seen[-1].tolist() == [True, True, False]
