@@ -7,7 +7,7 @@ undistortion belongs to triangulation.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -36,6 +36,41 @@ class Detection2D:
             raise ValueError(f"Detection2D shapes {self.keypoints.shape}/{self.cov.shape}, want (13, 2)/(13, 2, 2)")
         if self.confidence.shape != (NUM_JOINTS,) or self.box.shape != (4,):
             raise ValueError(f"Detection2D confidence/box shapes {self.confidence.shape}/{self.box.shape}")
+
+
+# No detector resolves a keypoint better than (0.5 px)^2 per axis; a smaller positive variance is raised to it.
+MIN_KEYPOINT_VAR_PX2 = 0.25
+
+
+def vetted(det: Detection2D) -> Detection2D:
+    """What a detector reports, as far as pose2d can believe it. A covariance that is non-finite, asymmetric
+    or not positive definite (zero, negative: triangulation would floor it at eps_m and publish a
+    centimetre-sure joint), or a non-finite OOD score, makes the view OOD (``invalid_cov`` /
+    ``invalid_score``: its pose is OOD, never valid); variances below :data:`MIN_KEYPOINT_VAR_PX2` are
+    raised to it; a non-finite keypoint confidence counts as 0 (``NaN < min_confidence`` passes no check)."""
+    why = []
+    c = det.cov
+    if not np.isfinite(c).all() or np.abs(c - np.swapaxes(c, -1, -2)).max() > 1e-6 * max(np.abs(c).max(), 1.0):
+        why.append("invalid_cov")
+    else:
+        lam, vec = np.linalg.eigh(0.5 * (c + np.swapaxes(c, -1, -2)))
+        if lam.min() <= 0.0:
+            why.append("invalid_cov")
+        elif lam.min() < MIN_KEYPOINT_VAR_PX2:
+            c = np.einsum("jab,jb,jcb->jac", vec, np.maximum(lam, MIN_KEYPOINT_VAR_PX2), vec)
+    score = det.ood_score
+    if score is not None and not np.isfinite(score):
+        why.append("invalid_score")
+        score = None
+    conf = np.where(np.isfinite(det.confidence), det.confidence, 0.0)
+    if not why and score is det.ood_score and c is det.cov and np.array_equal(conf, det.confidence):
+        return det
+    reason = ",".join(r for r in (det.ood_reason if det.ood else "", *why) if r)
+    return replace(det, cov=c, confidence=conf, ood_score=score, ood=det.ood or bool(why), ood_reason=reason)
+
+
+def vetted_views(dets: dict[str, list[Detection2D]]) -> dict[str, list[Detection2D]]:
+    return {cam: [vetted(d) for d in ds] for cam, ds in dets.items()}
 
 
 @dataclass(frozen=True)

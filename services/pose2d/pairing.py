@@ -9,21 +9,34 @@ from shared.messages import Frame, SimTruth
 from shared.metrics import Counters
 
 
+MAX_PENDING = 8  # frames kept per camera waiting for their mate (0.32 s at 25 Hz): a silent camera costs no more
+
+
 class StereoPairer:
-    """Pairs frames of ``cams`` (exactly two) by seq, checking their capture stamps agree."""
+    """Pairs frames of ``cams`` (exactly two) by seq, checking their capture stamps agree. At most
+    :data:`MAX_PENDING` frames wait per camera (the oldest go first, counted), and a frame captured no later
+    than the last pair is late (``pairing.late``): a pair never goes back in time."""
 
     def __init__(self, cams: tuple[str, str], counters: Counters, tolerance_s: float = 0.005) -> None:
         self.cams = cams
         self.counters = counters
         self.tolerance_s = tolerance_s
         self._pending: dict[str, dict[int, Frame]] = {c: {} for c in cams}
+        self._last_stamp = float("-inf")
 
     def add(self, frame: Frame) -> tuple[Frame, Frame] | None:
         """Add one frame; returns (frame of cams[0], frame of cams[1]) when its tick is complete."""
         if frame.cam not in self._pending:
             self.counters.inc("pairing.unknown_cam")
             return None
-        self._pending[frame.cam][frame.seq] = frame
+        if frame.stamp <= self._last_stamp:
+            self.counters.inc("pairing.late")
+            return None
+        pending = self._pending[frame.cam]
+        pending[frame.seq] = frame
+        while len(pending) > MAX_PENDING:
+            del pending[min(pending, key=lambda s: pending[s].stamp)]
+            self.counters.inc("pairing.dropped")
         other = self.cams[1] if frame.cam == self.cams[0] else self.cams[0]
         mate = self._pending[other].get(frame.seq)
         if mate is None:
@@ -39,6 +52,7 @@ class StereoPairer:
                 del self._pending[c][s]
             self._pending[c].pop(frame.seq, None)
         pair = (frame, mate) if frame.cam == self.cams[0] else (mate, frame)
+        self._last_stamp = max(frame.stamp, mate.stamp)
         self.counters.inc("pairing.pairs")
         return pair
 

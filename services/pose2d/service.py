@@ -16,7 +16,7 @@ import zenoh
 
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.cross_view import CrossViewModel
-from services.pose2d.detector import Detection2D, Detector2D, StereoInput
+from services.pose2d.detector import Detection2D, Detector2D, StereoInput, vetted_views
 from services.pose2d.multi_person import MultiPersonEstimator
 from services.pose2d.pairing import TruthGrouper
 from services.pose2d.simulated_detector import SimulatedDetector
@@ -157,7 +157,7 @@ class Pose2DNode:
         single = f"{self.s.track_prefix}0"  # multi_person off: one person, one id
         ok = False
         try:
-            dets = self._seen(tick, self.detector.detect(tick))
+            dets = self._seen(tick, vetted_views(self.detector.detect(tick)))
             if self.multi is None:
                 poses = [self.estimator.estimate(tick, dets, single, self.detector.source)]
             else:
@@ -219,7 +219,8 @@ class Pose2DNode:
         """Single-person path: the best person per view, under the truth's human id."""
         tick = StereoInput(stamp=truth.stamp, seq=truth.seq, cams=self.estimator.cams, truth=truth)
         try:
-            pose = self.estimator.estimate(tick, self.detector.detect(tick), truth.human, self.detector.source)
+            pose = self.estimator.estimate(tick, vetted_views(self.detector.detect(tick)), truth.human,
+                                           self.detector.source)
         except Exception as exc:  # a bug or an input the detector cannot handle: OOD, never a crash
             self._failed(exc, truth.seq)
             pose = Pose3D(seq=truth.seq, stamp=truth.stamp, human=truth.human, ood=True,

@@ -9,6 +9,7 @@ joints at all, so no non-finite or absurd value is ever published.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -121,7 +122,7 @@ class StereoPoseEstimator:
         """The pose from one person's detection in each view (either may be None: missing_person);
         ``extra_reasons`` (e.g. from the cross-view association) make a pose with joints OOD."""
         views = [d for d in (d1, d2) if d is not None]
-        scores = [d.ood_score for d in views if d.ood_score is not None]
+        scores = [d.ood_score for d in views if d.ood_score is not None and math.isfinite(d.ood_score)]
         score = max(scores) if scores else None
         if d1 is None or d2 is None:
             missing = [c for c, d in zip(self.cams, (d1, d2)) if d is None]
@@ -141,7 +142,7 @@ class StereoPoseEstimator:
         check = check_triangulation(X, C, projective_depths(self.P1, self.P2, X), self.s.max_abs_m, self.s.max_std_m)
         if not check.ok:  # no joints at all: nothing absurd or non-finite leaves this service
             return self.ood_pose(tick, human, source, ",".join(reasons + [f"triangulation_{check.reason}"]), score)
-        if np.minimum(d1.confidence, d2.confidence).min() < self.s.min_confidence:
+        if not (np.minimum(d1.confidence, d2.confidence) >= self.s.min_confidence).all():  # NaN counts as low
             reasons.append("low_confidence")
         try:
             pose = validate(Pose3D, dict(seq=tick.seq, stamp=tick.stamp, human=human, joints=X, covs=C,
