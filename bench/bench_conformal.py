@@ -55,7 +55,7 @@ from services.motion.windows import WindowBank, load_sequences
 from shared.artefacts import update_manifest
 from shared.h36m import resolve_data_dir
 from shared.joints import JOINT_NAMES
-from shared.reachability import grow_radius_at, iso13855_radii
+from shared.reachability import DEPLOYMENT_SPEED, grow_radius_at, iso13855_radii
 
 log = logging.getLogger("bench.conformal")
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,7 +75,7 @@ INPUTS_SUFFIX = {"gt": "", "simulated": "_estinputs"}
 SIM_RIG_BATCH = 64  # windows sharing one simulated stereo rig
 PAPER_ROWS = {"iso_1.6": (97.93, 0.191), "paper_eps0.01": (98.25, 0.017)}
 DEPLOYED_ROW = "maxscore_session_eps0.01"  # the motion service's default calibration (services/motion/config.py)
-ISO_CAP_V_MAX = 2.0  # the motion service's default v_max (shared.reachability.DEPLOYMENT_SPEED)
+ISO_CAP_V_MAX = DEPLOYMENT_SPEED  # the motion service's default v_max
 
 
 # --------------------------------------------------------------------------- predictors

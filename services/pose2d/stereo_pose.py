@@ -9,7 +9,6 @@ joints at all, so no non-finite or absurd value is ever published.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass
 
@@ -122,7 +121,7 @@ class StereoPoseEstimator:
         """The pose from one person's detection in each view (either may be None: missing_person);
         ``extra_reasons`` (e.g. from the cross-view association) make a pose with joints OOD."""
         views = [d for d in (d1, d2) if d is not None]
-        scores = [d.ood_score for d in views if d.ood_score is not None and math.isfinite(d.ood_score)]
+        scores = [d.ood_score for d in views if d.ood_score is not None]
         score = max(scores) if scores else None
         if d1 is None or d2 is None:
             missing = [c for c, d in zip(self.cams, (d1, d2)) if d is None]

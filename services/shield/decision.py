@@ -11,7 +11,7 @@ state is the worst over persons; a lost producer is STOP; no occupancy at all is
 producer's fresh roster says the cameras saw nobody (:func:`cell_empty`): then the robot may run at full
 speed. A person that fresh roster names without an occupancy here is STOP, and so is a cell one of whose
 cameras that roster calls blind (:func:`roster_verdicts`), or whose producer's rosters stopped being
-trusted (:func:`roster_lost`)."""
+trusted (:func:`roster_trust`)."""
 from __future__ import annotations
 
 import math
@@ -95,19 +95,35 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
     return Trusted(s.human, h, max(age, 0.0), max(cfg.v_human, h.v_max), cap, occ.stamp, occ.mode)
 
 
+def roster_trust(roster: RosterState | None, now: float, now_mono: float,
+                 cfg: ShieldSettings) -> tuple[Received[Roster] | None, str | None]:
+    """(the newest roster, None) if it passes the same trust checks as an occupancy (newest not rejected,
+    arrived within ``watchdog_s``, capture not ahead of the clock and at most ``max_data_age_s`` old); else
+    (None, why the roster is lost), or (None, None) for a producer that never sent one (the roster-less
+    operation) or sent only invalid ones more than ``reject_hold_s`` ago. A lost roster may have named
+    someone without sets or a blind camera, so the people's own sets cannot run the robot meanwhile."""
+    if roster is None:
+        return None, None
+    rejected = roster.last_reject_mono
+    if roster.rec is None:
+        recent = rejected is not None and now_mono - rejected <= cfg.reject_hold_s
+        return None, "only invalid rosters received" if recent else None
+    rec = roster.rec
+    if rejected is not None and rejected >= rec.t_rx_mono:
+        return None, "the newest roster was invalid"
+    silent = now_mono - rec.t_rx_mono
+    if silent > cfg.watchdog_s:
+        return None, f"no roster for {silent:.3f} s > {cfg.watchdog_s} s"
+    age = now - rec.msg.stamp
+    if not -cfg.max_future_s <= age <= cfg.max_data_age_s:
+        return None, f"roster of {rec.msg.stamp:.3f} is {age:.3f} s old"
+    return rec, None
+
+
 def trusted_roster(roster: RosterState | None, now: float, now_mono: float,
                    cfg: ShieldSettings) -> Received[Roster] | None:
-    """The newest roster if it passes the same trust checks as an occupancy (newest not rejected, not
-    ahead of the clock, arrived within ``watchdog_s``, capture at most ``max_data_age_s`` old), else None."""
-    if roster is None or roster.rec is None:
-        return None
-    rec = roster.rec
-    if roster.last_reject_mono is not None and roster.last_reject_mono >= rec.t_rx_mono:
-        return None
-    age = now - rec.msg.stamp
-    if -cfg.max_future_s <= age <= cfg.max_data_age_s and now_mono - rec.t_rx_mono <= cfg.watchdog_s:
-        return rec
-    return None
+    """The newest roster if trusted (:func:`roster_trust`), else None."""
+    return roster_trust(roster, now, now_mono, cfg)[0]
 
 
 def cell_empty(roster: RosterState | None, now: float, now_mono: float, cfg: ShieldSettings) -> bool:
@@ -120,33 +136,12 @@ def cell_empty(roster: RosterState | None, now: float, now_mono: float, cfg: Shi
 
 def roster_verdicts(roster: RosterState | None, streams: list[StreamState], now: float, now_mono: float,
                     cfg: ShieldSettings) -> list[Verdict]:
-    """The STOP verdicts the trusted roster adds to the people's own (none without one): every person it
-    names who has no occupancy here, and a camera it calls blind."""
-    rec = trusted_roster(roster, now, now_mono, cfg)
+    """The STOP verdicts the roster adds to the people's own: every person a trusted roster names who has
+    no occupancy here, and a camera it calls blind; or the roster lost (:func:`roster_trust`)."""
+    rec, lost = roster_trust(roster, now, now_mono, cfg)
     if rec is None:
-        why = roster_lost(roster, now, now_mono, cfg)
-        return [] if why is None else [Verdict("STOP", "roster", why)]
+        return [] if lost is None else [Verdict("STOP", "roster", lost)]
     return unset_humans(rec, streams) + blind_views(rec)
-
-
-def roster_lost(roster: RosterState | None, now: float, now_mono: float, cfg: ShieldSettings) -> str | None:
-    """Why a producer that sends rosters gives no trusted one now (None: it never sent one, the roster-less
-    operation, or only invalid ones more than ``reject_hold_s`` ago). Its newest roster may have named someone
-    without sets or a blind camera, so the people's own sets cannot run the robot meanwhile."""
-    if roster is None:
-        return None
-    rejected = roster.last_reject_mono
-    if roster.rec is None:
-        if rejected is not None and now_mono - rejected <= cfg.reject_hold_s:
-            return "only invalid rosters received"
-        return None
-    rec = roster.rec
-    if rejected is not None and rejected >= rec.t_rx_mono:
-        return "the newest roster was invalid"
-    silent = now_mono - rec.t_rx_mono
-    if silent > cfg.watchdog_s:
-        return f"no roster for {silent:.3f} s > {cfg.watchdog_s} s"
-    return f"roster of {rec.msg.stamp:.3f} is {now - rec.msg.stamp:.3f} s old"
 
 
 def blind_views(rec: Received[Roster]) -> list[Verdict]:

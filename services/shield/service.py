@@ -164,9 +164,10 @@ def run(ctx: ServiceContext[ShieldSettings]) -> None:
                 if last_tick is None:
                     raise
                 counters.inc("cycle.error")
-                if counters.get("cycle.error") % 100 == 1:  # the first, then every 100th (a bug repeats each cycle)
+                n_err = counters.get("cycle.error")
+                if n_err % 100 == 1:  # the first, then every 100th (a bug repeats each cycle)
                     log.exception("cycle %d failed (STOP, braking on the last verified plan; %d so far): %s", n,
-                                  counters.get("cycle.error"), exc)
+                                  n_err, exc)
                 tick = Tick(Verdict("STOP", "cycle_error", f"{type(exc).__name__}; braking on the last verified plan"),
                             0.0, last_tick.plan_t, last_tick.plan_q, last_tick.capsules)
             n_prev = n
