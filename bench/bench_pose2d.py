@@ -9,9 +9,15 @@
 2. 3D chi-square 95 % coverage on held-out SIMULATED noisy projections (scenario seeds not used for the
    artefact): raw detector sigma vs the shipped artefact models/pose2d_uncertainty_sim.json.
 3. Tracking on the two_person scenario (simulated detector): id switches, ids created, matched frames.
+4. A left/right swap in one view (services/pose2d/left_right.py): the simulated detector's detections with
+   one person's left and right joints exchanged in one view for episodes of 5-15 frames (a fifth of the
+   frames), on the shipped rig and on a narrow one (25 deg apart); the decision on (``lr_check``) beside the
+   previous rule (off: as detected unless only the mirrored labelling passes the gate), on the same
+   detections in the same run. A published valid pose is ``valid_wrong`` when a joint is more than 0.2 m off
+   and outside the 99.99 % ellipsoid of its own published covariance.
 
 Writes bench/results/pose2d.json (latency_ms.stock_p50, latency_ms.sigma_p50, coverage3d_95.raw,
-coverage3d_95.calibrated, tracking.id_switches, ...). Sections 2 and 3 need no torch.
+coverage3d_95.calibrated, tracking.id_switches, lr_swap.<rig>.<rule>.swapped.valid_wrong_pct, ...). Sections 2 and 3 need no torch.
 """
 from __future__ import annotations
 
@@ -42,6 +48,9 @@ log = logging.getLogger("bench_pose2d")
 REPO = Path(__file__).resolve().parents[1]
 ARTEFACT = REPO / "models" / "pose2d_uncertainty_sim.json"
 DT = 0.04
+# a valid pose is wrong when a joint is this far off and outside its own 99.99 % ellipsoid (chi-square, 3 dof)
+WRONG_M = 0.2
+WRONG_MAHA2 = 21.1
 
 
 def _bench_image(w: int = 640, h: int = 480) -> np.ndarray:
@@ -175,6 +184,77 @@ def bench_tracking(frames: int, seed: int) -> dict[str, Any]:
             "estimate_ms_p50": float(np.median(times) * 1e3), "scenario": "two_person", "seed": seed}
 
 
+def _swap_outcomes(poses: list, truths: tuple, swapped: set[str], out: dict[str, dict[str, int]]) -> None:
+    """Counts each published pose as valid_right / valid_wrong / ood (module docstring), for the true
+    person nearest its centroid, split by whether that person was swapped in a view this tick."""
+    for p in poses:
+        if p.joints is None:
+            continue
+        c = np.median(p.joints, axis=0)
+        t = min(truths, key=lambda t: float(np.linalg.norm(np.median(t.joints, axis=0) - c)))
+        kind = "swapped" if t.human in swapped else "clean"
+        e = p.joints - t.joints
+        maha2 = np.einsum("ji,jik,jk->j", e, np.linalg.inv(p.covs), e)
+        wrong = bool(((np.linalg.norm(e, axis=1) > WRONG_M) & (maha2 > WRONG_MAHA2)).any())
+        key = "ood" if p.ood else "valid_wrong" if wrong else "valid_right"
+        out[kind][key] += 1
+
+
+def bench_lr_swap(frames: int, seeds: list[int]) -> dict[str, Any]:
+    """Section 4 of the module docstring."""
+    from services.pose2d.association import mirrored
+
+    rigs = {"shipped_70deg": {}, "narrow_25deg": {"separation_deg": 25.0}}
+    result: dict[str, Any] = {}
+    for rig_name, rig_kw in rigs.items():
+        cams = sim_rig(["cam0", "cam1"], **rig_kw)
+        calib = calibration(cams)
+        rules: dict[str, Any] = {}
+        for rule in ("previous", "lr_check"):
+            counts = {k: {"valid_right": 0, "valid_wrong": 0, "ood": 0} for k in ("swapped", "clean")}
+            counters = Counters()
+            for scenario in ("approach_reach", "two_person"):
+                for seed in seeds:
+                    s = Pose2DSettings(seed=seed, ood_rate=0.0, lr_check=rule == "lr_check")
+                    est = MultiPersonEstimator(calib, s, counters)
+                    det = SimulatedDetector(s, calib)
+                    scene = build_scene(scenario, seed)
+                    rng = np.random.default_rng(seed)
+                    episode: dict[str, tuple[str, int]] = {}  # human -> (camera, frames left)
+                    t0 = time.time() - frames * DT
+                    for k in range(frames):
+                        truths = tuple(sim_truth(h, scenario, j, cams, k, t0 + k * DT)
+                                       for h, j in scene.poses_at(k * DT).items())
+                        tick = StereoInput(truths[0].stamp, k, est.cams, truths=truths)
+                        dets = det.detect(tick)
+                        swapped: set[str] = set()
+                        for t in truths:
+                            cam, left = episode.get(t.human, ("", 0))
+                            if left == 0 and rng.random() < 0.02:  # mean episode 10 frames: ~1/6 of frames
+                                cam, left = str(rng.choice(est.cams)), int(rng.integers(5, 16))
+                            episode[t.human] = (cam, max(left - 1, 0))
+                            if left > 0:  # exchange left and right in this person's detection in that view
+                                ci = t.cams.index(cam)
+                                near = [float(np.abs(d.keypoints - t.joints2d[ci]).mean()) for d in dets[cam]]
+                                i = int(np.argmin(near))
+                                dets[cam][i] = mirrored(dets[cam][i])
+                                swapped.add(t.human)
+                        _swap_outcomes(est.estimate(tick, dets, "simulated"), truths, swapped, counts)
+            rows: dict[str, Any] = {}
+            for kind, c in counts.items():
+                n = max(sum(c.values()), 1)
+                rows[kind] = {f"{k}_pct": 100.0 * v / n for k, v in c.items()} | {"poses": sum(c.values())}
+            rows["decided_by"] = {k.split("association.lr_", 1)[1]: v for k, v in counters.snapshot().items()
+                                  if k.startswith("association.lr_") and k not in
+                                  ("association.lr_swap_suspected", "association.lr_ambiguous")}
+            rules[rule] = rows
+        result[rig_name] = rules
+    result["setup"] = {"scenarios": ["approach_reach", "two_person"], "seeds": seeds, "frames": frames,
+                       "episode_frames": [5, 15], "valid_wrong": f"published valid, a joint > {WRONG_M} m off and Mahalanobis^2 > {WRONG_MAHA2}",
+                       "data": "SIMULATED detector on simulator truth, swaps injected by the bench"}
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", default="", help="YOLO26-pose checkpoint (default: random weights, offline)")
@@ -183,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nms-free", action="store_true", help="time the one-to-one branch")
     ap.add_argument("--coverage-seeds", type=int, default=20)
     ap.add_argument("--tracking-frames", type=int, default=750)
+    ap.add_argument("--lr-frames", type=int, default=500, help="frames per scenario and seed (left/right swaps)")
+    ap.add_argument("--lr-seeds", type=int, default=3)
     ap.add_argument("--skip-latency", action="store_true", help="no torch/ultralytics: coverage and tracking only")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "pose2d.json")
     args = ap.parse_args(argv)
@@ -207,6 +289,15 @@ def main(argv: list[str] | None = None) -> int:
     log.info("3D chi2 95 %% coverage on held-out simulated projections: raw %.3f, scaled %.3f, calibrated %.3f "
              "(2D raw %.3f -> %.3f)", c["raw"], c["scaled_no_cross"], c["calibrated"], c["coverage2d_95"]["raw"],
              c["coverage2d_95"]["calibrated"])
+    out["lr_swap"] = bench_lr_swap(args.lr_frames, list(range(args.lr_seeds)))
+    for rig_name in ("shipped_70deg", "narrow_25deg"):
+        for rule in ("previous", "lr_check"):
+            r = out["lr_swap"][rig_name][rule]
+            log.info("left/right swap in one view, %s rig, %-8s: swapped poses valid-wrong %5.1f %% / valid-right %5.1f %% "
+                     "/ OOD %5.1f %% (%d); clean poses valid-wrong %.2f %% / OOD %.2f %% (%d); decided by %s", rig_name,
+                     rule, r["swapped"]["valid_wrong_pct"], r["swapped"]["valid_right_pct"], r["swapped"]["ood_pct"],
+                     r["swapped"]["poses"], r["clean"]["valid_wrong_pct"], r["clean"]["ood_pct"], r["clean"]["poses"],
+                     r["decided_by"])
     out["tracking"] = bench_tracking(args.tracking_frames, 1)
     t = out["tracking"]
     log.info("tracking two_person (%d frames): id switches %d, ids %d for %d people, matched valid poses %d, "

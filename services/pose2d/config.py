@@ -68,6 +68,11 @@ class Pose2DSettings(BaseSettings):
     multi_person: bool = Field(True, description="associate and track several people (ids prefix+n); off: "
                                "the best person per view, published under the simulator's human id")
     assoc_gate: float = Field(0.15, gt=0, le=2, description="cross-view gate: median epipolar distance / person size")
+    lr_check: bool = Field(True, description="when a pair passes the gate both as detected and with one view's "
+                           "left/right exchanged, decide (left_right.py) and publish OOD lr_ambiguous if nothing "
+                           "settles it; off: as detected unless only the mirrored labelling passes")
+    lr_reference_max_age_s: float = Field(0.2, gt=0, le=2, description="a track's last valid pose settles the "
+                                          "labelling only if at most this old")
     track_gate_m: float = Field(0.5, gt=0, le=5, description="3D gate round a track's predicted centroid (m)")
     track_gate_speed_mps: float = Field(2.5, ge=0, le=10,
                                         description="the gate grows by this times the time since last seen (m/s)")

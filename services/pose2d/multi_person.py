@@ -20,6 +20,7 @@ from services.pose2d.detector import Detection2D, StereoInput
 from services.pose2d.single_view import GuardZone, ViewRay, viewing_ray
 from services.pose2d.stereo_pose import StereoPoseEstimator
 from services.pose2d.tracking import Observation, PersonTracker, centroid
+from shared.joints import NUM_JOINTS
 from shared.messages import Calibration, CameraModel, Pose3D
 from shared.metrics import Counters
 
@@ -37,7 +38,7 @@ class MultiPersonEstimator:
         self.stereo = StereoPoseEstimator(calibration, settings, counters, self.log)
         self.cams = self.stereo.cams
         self.associator = CrossViewAssociator(self.stereo.cam1, self.stereo.cam2, gate=settings.assoc_gate,
-                                              min_confidence=settings.min_confidence)
+                                              min_confidence=settings.min_confidence, lr_check=settings.lr_check)
         guard = GuardZone.parse(settings.single_view_zone) if settings.single_view_guard else None
         self.unaccounted = 0  # detections of the last tick that reached no published id (Roster.unaccounted)
         self.tracker = PersonTracker(settings.track_gate_m, settings.track_gate_speed_mps, settings.track_expire_s,
@@ -46,17 +47,26 @@ class MultiPersonEstimator:
     def estimate(self, tick: StereoInput, dets: dict[str, list[Detection2D]], source: str) -> list[Pose3D]:
         """Poses of every live track at this tick (sorted by id); a track's first pose may be OOD."""
         v1, v2 = dets.get(self.cams[0], []), dets.get(self.cams[1], [])
-        pairs, un1, un2 = self.associator.associate(v1, v2, self.tracker.predicted(tick.stamp))
+        pairs, un1, un2 = self.associator.associate(
+            v1, v2, self.tracker.predicted(tick.stamp),
+            self.tracker.references(tick.stamp, self.s.lr_reference_max_age_s, NUM_JOINTS))
         if un1 or un2:
             self.counters.inc("association.single_view", len(un1) + len(un2))
         poses: list[Pose3D] = []
         obs: list[Observation] = []
         for p in pairs:
             d2 = mirrored(v2[p.i2]) if p.mirrored else v2[p.i2]
-            extra = ("lr_swap_suspected",) if p.mirrored else ()
+            extra = ("lr_swap_suspected",) if p.mirrored else ("lr_ambiguous",) if p.ambiguous else ()
+            if p.decided_by != "gate":
+                self.counters.inc(f"association.lr_{p.decided_by}")
+            if extra:
+                self.counters.inc(f"association.{extra[0]}")
             pose = self.stereo.estimate_pair(tick, v1[p.i1], d2, UNASSIGNED, source, extra)
             poses.append(pose)
-            obs.append(Observation(centroid(pose.joints) if pose.joints is not None else None))
+            # the left/right reference: a valid pose, or one OOD only because its swap was found and corrected
+            reference = pose.joints is not None and set(pose.ood_reason.split(",")) <= {"", "lr_swap_suspected"}
+            obs.append(Observation(centroid(pose.joints) if pose.joints is not None else None,
+                                   pose.joints if reference else None))
         rays = self._rays(v1, un1, self.stereo.cam1) + self._rays(v2, un2, self.stereo.cam2)
         # A pair whose triangulation failed is two views of someone with no 3D: its rays, like a one-view
         # person's, keep the track they sight, are explained by a track matched this tick, or start a

@@ -51,9 +51,15 @@ class PersonTrack:
     created: float
     hits: int = 1
     last_sighted: float = -np.inf  # last single-view sighting (only delays expiry)
+    joints: np.ndarray | None = None  # last reference pose [J, 3] (Observation.joints), and its stamp
+    joints_stamp: float = -np.inf
 
     def predict(self, stamp: float) -> np.ndarray:
         return self.centroid + self.velocity * max(stamp - self.last_seen, 0.0)
+
+    def remember(self, joints: np.ndarray | None, stamp: float) -> None:
+        if joints is not None:
+            self.joints, self.joints_stamp = np.asarray(joints, float), stamp
 
 
 @dataclass
@@ -72,9 +78,11 @@ class ProvisionalTrack:
 
 @dataclass(frozen=True)
 class Observation:
-    """A person triangulated this tick: its centroid (None: no usable 3D, so no track either)."""
+    """A person triangulated this tick: its centroid (None: no usable 3D, so no track either) and, for a
+    valid pose or one OOD only for a left/right swap it undid, its joints (the track's left/right reference)."""
 
     centroid: np.ndarray | None
+    joints: np.ndarray | None = None
 
 
 @dataclass
@@ -130,6 +138,16 @@ class PersonTracker:
         """Predicted centroids [T, 3] of the live tracks (order of :attr:`tracks`)."""
         return np.array([t.predict(stamp) for t in self.tracks.values()]).reshape(-1, 3)
 
+    def references(self, stamp: float, max_age_s: float, num_joints: int) -> np.ndarray:
+        """Each live track's last valid pose moved with its centroid velocity to ``stamp`` [T, J, 3]; NaN
+        for a track without one in the last ``max_age_s`` (limbs go anywhere in longer)."""
+        out = np.full((len(self.tracks), num_joints, 3), np.nan)
+        for k, t in enumerate(self.tracks.values()):
+            age = stamp - t.joints_stamp
+            if t.joints is not None and 0.0 <= age <= max_age_s:
+                out[k] = t.joints + t.velocity * age
+        return out
+
     def _new_id(self) -> str:
         tid = f"{self.prefix}{self._next}"
         self._next += 1
@@ -161,6 +179,7 @@ class PersonTracker:
             for i, k in zip(*linear_sum_assignment(cost)):
                 if cost[i, k] < INFEASIBLE:
                     self._update(tracks[k], obs[i].centroid, stamp)  # type: ignore[arg-type]
+                    tracks[k].remember(obs[i].joints, stamp)
                     ids[i] = tracks[k].id
                     seen.add(tracks[k].id)
         out = TrackStep(ids)
@@ -182,6 +201,7 @@ class PersonTracker:
             if ids[i] is None and o.centroid is not None:
                 tid = self._new_id()
                 self.tracks[tid] = PersonTrack(tid, np.asarray(o.centroid, float), np.zeros(3), stamp, stamp)
+                self.tracks[tid].remember(o.joints, stamp)
                 ids[i] = tid
                 out.started.append(tid)
         return out
@@ -204,6 +224,7 @@ class PersonTracker:
                 i, p = free[a], prov[b]
                 del self.provisional[p.id]
                 self.tracks[p.id] = PersonTrack(p.id, np.asarray(obs[i].centroid, float), np.zeros(3), stamp, p.created)
+                self.tracks[p.id].remember(obs[i].joints, stamp)
                 out.ids[i] = p.id
                 out.promoted.append(p.id)
                 seen.add(p.id)
