@@ -11,13 +11,18 @@
 3. Tracking on the two_person scenario (simulated detector): id switches, ids created, matched frames.
 4. A left/right swap in one view (services/pose2d/left_right.py): the simulated detector's detections with
    one person's left and right joints exchanged in one view for episodes of 5-15 frames (a fifth of the
-   frames), on the shipped rig and on a narrow one (25 deg apart); the decision on (``lr_check``) beside the
-   previous rule (off: as detected unless only the mirrored labelling passes the gate), on the same
-   detections in the same run. A published valid pose is ``valid_wrong`` when a joint is more than 0.2 m off
+   frames), on the shipped rig and on a narrow one (25 deg apart); the defaults (``lr_check``, with the
+   views-disagree check of section 5) beside the previous code's rules (``previous``: as detected unless
+   only the mirrored labelling passes the gate, no views-disagree check), on the same detections in the
+   same run. A published valid pose is ``valid_wrong`` when a joint is more than 0.2 m off
    and outside the 99.99 % ellipsoid of its own published covariance.
+5. Views that disagree (stereo_pose.py, ``view_disagreement_chi2``): on a fifth of the frames 1-3 joints of
+   one view are moved 10-80 px in a random direction with their sigma unchanged (an occluded joint a
+   detector places with confidence); the check off and on, same detections.
 
 Writes bench/results/pose2d.json (latency_ms.stock_p50, latency_ms.sigma_p50, coverage3d_95.raw,
-coverage3d_95.calibrated, tracking.id_switches, lr_swap.<rig>.<rule>.swapped.valid_wrong_pct, ...). Sections 2 and 3 need no torch.
+coverage3d_95.calibrated, tracking.id_switches, lr_swap.<rig>.<rule>.swapped.valid_wrong_pct,
+view_disagreement.<off|on>.displaced.valid_wrong_pct, ...). Sections 2 and 3 need no torch.
 """
 from __future__ import annotations
 
@@ -41,6 +46,7 @@ from services.pose2d.detector import StereoInput
 from services.pose2d.multi_person import MultiPersonEstimator
 from services.pose2d.simulated_detector import SimulatedDetector
 from services.pose2d.uncertainty import UncertaintyModel, coverage, load_uncertainty
+from shared.joints import NUM_JOINTS
 from shared.metrics import Counters
 from tools.pose2d_uncertainty import simulate_samples
 
@@ -184,20 +190,20 @@ def bench_tracking(frames: int, seed: int) -> dict[str, Any]:
             "estimate_ms_p50": float(np.median(times) * 1e3), "scenario": "two_person", "seed": seed}
 
 
-def _swap_outcomes(poses: list, truths: tuple, swapped: set[str], out: dict[str, dict[str, int]]) -> None:
+def _outcomes(poses: list, truths: tuple, corrupted: set[str], out: dict[str, dict[str, int]], kind: str) -> None:
     """Counts each published pose as valid_right / valid_wrong / ood (module docstring), for the true
-    person nearest its centroid, split by whether that person was swapped in a view this tick."""
+    person nearest its centroid, under ``kind`` if that person's detection was corrupted in a view this tick,
+    else under ``clean``."""
     for p in poses:
         if p.joints is None:
             continue
         c = np.median(p.joints, axis=0)
         t = min(truths, key=lambda t: float(np.linalg.norm(np.median(t.joints, axis=0) - c)))
-        kind = "swapped" if t.human in swapped else "clean"
+        row = out[kind if t.human in corrupted else "clean"]
         e = p.joints - t.joints
         maha2 = np.einsum("ji,jik,jk->j", e, np.linalg.inv(p.covs), e)
         wrong = bool(((np.linalg.norm(e, axis=1) > WRONG_M) & (maha2 > WRONG_MAHA2)).any())
-        key = "ood" if p.ood else "valid_wrong" if wrong else "valid_right"
-        out[kind][key] += 1
+        row["ood" if p.ood else "valid_wrong" if wrong else "valid_right"] += 1
 
 
 def bench_lr_swap(frames: int, seeds: list[int]) -> dict[str, Any]:
@@ -215,7 +221,8 @@ def bench_lr_swap(frames: int, seeds: list[int]) -> dict[str, Any]:
             counters = Counters()
             for scenario in ("approach_reach", "two_person"):
                 for seed in seeds:
-                    s = Pose2DSettings(seed=seed, ood_rate=0.0, lr_check=rule == "lr_check")
+                    s = Pose2DSettings(seed=seed, ood_rate=0.0) if rule == "lr_check" else Pose2DSettings(
+                        seed=seed, ood_rate=0.0, lr_check=False, view_disagreement_chi2=0.0)
                     est = MultiPersonEstimator(calib, s, counters)
                     det = SimulatedDetector(s, calib)
                     scene = build_scene(scenario, seed)
@@ -239,7 +246,7 @@ def bench_lr_swap(frames: int, seeds: list[int]) -> dict[str, Any]:
                                 i = int(np.argmin(near))
                                 dets[cam][i] = mirrored(dets[cam][i])
                                 swapped.add(t.human)
-                        _swap_outcomes(est.estimate(tick, dets, "simulated"), truths, swapped, counts)
+                        _outcomes(est.estimate(tick, dets, "simulated"), truths, swapped, counts, "swapped")
             rows: dict[str, Any] = {}
             for kind, c in counts.items():
                 n = max(sum(c.values()), 1)
@@ -252,6 +259,48 @@ def bench_lr_swap(frames: int, seeds: list[int]) -> dict[str, Any]:
     result["setup"] = {"scenarios": ["approach_reach", "two_person"], "seeds": seeds, "frames": frames,
                        "episode_frames": [5, 15], "valid_wrong": f"published valid, a joint > {WRONG_M} m off and Mahalanobis^2 > {WRONG_MAHA2}",
                        "data": "SIMULATED detector on simulator truth, swaps injected by the bench"}
+    return result
+
+
+def bench_view_disagreement(frames: int, seeds: list[int]) -> dict[str, Any]:
+    """Section 5 of the module docstring."""
+    from dataclasses import replace
+
+    cams = sim_rig(["cam0", "cam1"])
+    calib = calibration(cams)
+    result: dict[str, Any] = {}
+    for rule, chi2_max in (("off", 0.0), ("on", Pose2DSettings().view_disagreement_chi2)):
+        counts = {k: {"valid_right": 0, "valid_wrong": 0, "ood": 0} for k in ("displaced", "clean")}
+        for seed in seeds:
+            s = Pose2DSettings(seed=seed, ood_rate=0.0, view_disagreement_chi2=chi2_max)
+            est, det, scene = MultiPersonEstimator(calib, s, Counters()), SimulatedDetector(s, calib), build_scene(
+                "approach_reach", seed)
+            rng = np.random.default_rng(100 + seed)
+            t0 = time.time() - frames * DT
+            for k in range(frames):
+                truths = tuple(sim_truth(h, "approach_reach", j, cams, k, t0 + k * DT)
+                               for h, j in scene.poses_at(k * DT).items())
+                tick = StereoInput(truths[0].stamp, k, est.cams, truths=truths)
+                dets = det.detect(tick)
+                moved: set[str] = set()
+                if rng.random() < 0.2:  # 1-3 joints of one view placed 10-80 px off, the sigma unchanged
+                    cam = str(rng.choice(est.cams))
+                    d = dets[cam][0]
+                    uv = d.keypoints.copy()
+                    j = rng.choice(NUM_JOINTS, int(rng.integers(1, 4)), replace=False)
+                    ang = rng.uniform(0, 2 * np.pi, len(j))
+                    uv[j] += rng.uniform(10, 80, len(j))[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+                    dets[cam][0] = replace(d, keypoints=uv)
+                    moved.add(truths[0].human)
+                _outcomes(est.estimate(tick, dets, "simulated"), truths, moved, counts, "displaced")
+        rows: dict[str, Any] = {}
+        for kind, c in counts.items():
+            n = max(sum(c.values()), 1)
+            rows[kind] = {f"{k}_pct": 100.0 * v / n for k, v in c.items()} | {"poses": sum(c.values())}
+        result[rule] = rows | {"view_disagreement_chi2": chi2_max}
+    result["setup"] = {"scenario": "approach_reach", "seeds": seeds, "frames": frames, "displaced_share": 0.2,
+                       "displacement_px": [10, 80], "joints": [1, 3], "rig": "shipped (70 deg)",
+                       "data": "SIMULATED detector on simulator truth, displacements injected by the bench"}
     return result
 
 
@@ -298,6 +347,13 @@ def main(argv: list[str] | None = None) -> int:
                      rule, r["swapped"]["valid_wrong_pct"], r["swapped"]["valid_right_pct"], r["swapped"]["ood_pct"],
                      r["swapped"]["poses"], r["clean"]["valid_wrong_pct"], r["clean"]["ood_pct"], r["clean"]["poses"],
                      r["decided_by"])
+    out["view_disagreement"] = bench_view_disagreement(args.lr_frames, list(range(args.lr_seeds)))
+    for rule in ("off", "on"):
+        r = out["view_disagreement"][rule]
+        log.info("joints displaced 10-80 px in one view, views_disagree check %-3s: displaced poses valid-wrong %5.1f %% "
+                 "/ valid-right %5.1f %% / OOD %5.1f %% (%d); clean poses OOD %.2f %% (%d)", rule,
+                 r["displaced"]["valid_wrong_pct"], r["displaced"]["valid_right_pct"], r["displaced"]["ood_pct"],
+                 r["displaced"]["poses"], r["clean"]["ood_pct"], r["clean"]["poses"])
     out["tracking"] = bench_tracking(args.tracking_frames, 1)
     t = out["tracking"]
     log.info("tracking two_person (%d frames): id switches %d, ids %d for %d people, matched valid poses %d, "

@@ -24,6 +24,7 @@ from scipy.optimize import linear_sum_assignment
 
 from services.pose2d import left_right
 from services.pose2d.detector import Detection2D
+from services.pose2d.epipolar import block_diagonal, epipolar_distances, fundamental_matrix
 from services.pose2d.left_right import MIRROR as _MIRROR
 from services.pose2d.triangulation import triangulate_points, triangulate_with_input_cov, undistort_with_cov
 from shared.messages import CameraModel
@@ -46,27 +47,6 @@ class ViewPair:
     centroid: np.ndarray
     ambiguous: bool = False
     decided_by: str = "gate"
-
-
-def fundamental_matrix(P1: np.ndarray, P2: np.ndarray) -> np.ndarray:
-    """F with x2^T F x1 = 0 for undistorted pixels: F = [e2]_x P2 P1^+, e2 = P2 C1 (H&Z eq. 9.1)."""
-    _, _, vt = np.linalg.svd(P1)
-    c1 = vt[-1]  # camera-1 centre (homogeneous null vector of P1)
-    e2 = P2 @ c1
-    ex = np.array([[0.0, -e2[2], e2[1]], [e2[2], 0.0, -e2[0]], [-e2[1], e2[0], 0.0]])
-    F = ex @ P2 @ np.linalg.pinv(P1)
-    return F / np.linalg.norm(F)
-
-
-def epipolar_distances(F: np.ndarray, uv1: np.ndarray, uv2: np.ndarray) -> np.ndarray:
-    """Symmetric point-to-epipolar-line distance (px) per joint, [J]: mean of the distance of x2 to
-    F x1 in image 2 and of x1 to F^T x2 in image 1."""
-    x1 = np.concatenate([uv1, np.ones((uv1.shape[0], 1))], axis=1)
-    x2 = np.concatenate([uv2, np.ones((uv2.shape[0], 1))], axis=1)
-    l2 = x1 @ F.T  # lines in image 2
-    l1 = x2 @ F  # lines in image 1
-    r = np.abs(np.sum(x2 * l2, axis=1))
-    return 0.5 * (r / np.maximum(np.hypot(l2[:, 0], l2[:, 1]), 1e-12) + r / np.maximum(np.hypot(l1[:, 0], l1[:, 1]), 1e-12))
 
 
 def _box_size(box: np.ndarray) -> float:
@@ -118,9 +98,7 @@ class CrossViewAssociator:
                 X = triangulate_points(self.P1, self.P2, a, b)
                 use_mirror = c_plain > self.gate >= c_mirror
                 if self.lr_check and max(c_plain, c_mirror) <= self.gate:
-                    sigma_c = np.zeros((len(a), 4, 4))  # the views' noise independent: block-diagonal
-                    sigma_c[:, :2, :2], sigma_c[:, 2:, 2:] = ca, cb
-                    _, C = triangulate_with_input_cov(self.P1, self.P2, a, b, sigma_c)
+                    _, C = triangulate_with_input_cov(self.P1, self.P2, a, b, block_diagonal(ca, cb))
                     Xm = triangulate_points(self.P1, self.P2, a, b[_MIRROR])
                     sums = left_right.epipolar_sums(self.F, a, ca, da.confidence, b, cb, db.confidence,
                                                     self.min_confidence)

@@ -100,6 +100,10 @@ class Pose2DSettings(BaseSettings):
     cross_corr_v: float = Field(0.0, ge=-0.99, le=0.99, description="cross-view correlation of v (fixed / until calibrated)")
     eps_m: float = Field(0.01, ge=0, le=0.5, description="isotropic std added to every 3D covariance (m)")
     min_confidence: float = Field(0.3, ge=0, le=1, description="a joint below this in either view makes the pose OOD")
+    view_disagreement_chi2: float = Field(30.0, ge=0, description="a confident joint whose epipolar chi-square "
+                                          "(1 dof, under the calibrated 2D covariances) exceeds this makes the pose "
+                                          "OOD views_disagree (30: a 5.5-sigma disagreement, 4e-8 per joint for "
+                                          "Gaussian noise); 0: no check")
     max_abs_m: float = Field(10.0, gt=0, description="|X| beyond this (m): triangulation failed")
     max_std_m: float = Field(0.5, gt=0, description="a 3D std above this (m): triangulation failed")
     # ---- runtime

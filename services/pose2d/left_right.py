@@ -8,10 +8,8 @@ and the swapped one triangulates 0.5-1.8 m wrong with small covariances. In this
 1. **Harmless.** If the mirrored triangulation lies inside the as-detected pose's own :data:`HARMLESS_Q`
    ellipsoid (chi-square, 3 dof, under its triangulation covariance) at every joint, as for a person seen
    side-on, the published uncertainty covers either labelling: as detected.
-2. **Epipolar test.** Per joint, the first-order (Sampson) epipolar residual e = x2^T F x1 over its standard
-   deviation from both 2D covariances, var(e) = l1^T S1 l1 + l2^T S2 l2 with l1 = (F^T x2)_12 and
-   l2 = (F x1)_12 (Hartley & Zisserman 2003, Sec. 4.2.6 with anisotropic noise), is chi-square with one
-   degree of freedom for a correct match. Each labelling's sum over the n left/right joints confident in both
+2. **Epipolar test.** Per joint, the Sampson epipolar chi-square under both views' 2D covariances
+   (epipolar.py) has one degree of freedom for a correct match. Each labelling's sum over the n left/right joints confident in both
    views (each joint capped at :data:`CHI2_CAP`, 4 sigma, so one occluded joint cannot decide) is tested
    against chi-square(n): a labelling the test accepts (below the :data:`ACCEPT_Q` quantile) wins over one it
    rejects (above :data:`REJECT_Q`). When both are accepted the swap left the views consistent (left and right
@@ -38,6 +36,7 @@ from typing import Literal
 import numpy as np
 from scipy.stats import chi2
 
+from services.pose2d.epipolar import block_diagonal, epipolar_chi2
 from shared.joints import JOINT_INDEX as J
 from shared.joints import MIRROR_PAIRS, NUM_JOINTS
 
@@ -58,17 +57,6 @@ for _a, _b in MIRROR_PAIRS:
 Labelling = Literal["as_detected", "mirrored", "ambiguous"]
 
 
-def epipolar_chi2(F: np.ndarray, uv1: np.ndarray, cov1: np.ndarray, uv2: np.ndarray, cov2: np.ndarray) -> np.ndarray:
-    """Per-joint Sampson epipolar chi-square [J] (1 dof) of undistorted pixels [J, 2] with covariances [J, 2, 2]."""
-    x1 = np.concatenate([uv1, np.ones((uv1.shape[0], 1))], axis=1)
-    x2 = np.concatenate([uv2, np.ones((uv2.shape[0], 1))], axis=1)
-    l2 = (x1 @ F.T)[:, :2]  # d e / d x2
-    l1 = (x2 @ F)[:, :2]  # d e / d x1
-    e = np.sum(x2 * (x1 @ F.T), axis=1)
-    var = np.einsum("ji,jik,jk->j", l1, cov1, l1) + np.einsum("ji,jik,jk->j", l2, cov2, l2)
-    return e**2 / np.maximum(var, 1e-300)
-
-
 def epipolar_sums(F: np.ndarray, uv1: np.ndarray, cov1: np.ndarray, conf1: np.ndarray, uv2: np.ndarray,
                   cov2: np.ndarray, conf2: np.ndarray, min_confidence: float) -> tuple[float, float, int]:
     """Capped chi-square sums as detected and with view 2 mirrored, over the n left/right joints confident
@@ -77,9 +65,9 @@ def epipolar_sums(F: np.ndarray, uv1: np.ndarray, cov1: np.ndarray, conf1: np.nd
     ok &= MIRROR != np.arange(NUM_JOINTS)
     if not ok.any():
         return 0.0, 0.0, 0
-    plain = epipolar_chi2(F, uv1[ok], cov1[ok], uv2[ok], cov2[ok])
+    plain = epipolar_chi2(F, uv1[ok], uv2[ok], block_diagonal(cov1[ok], cov2[ok]))
     m = MIRROR[ok]
-    mirror = epipolar_chi2(F, uv1[ok], cov1[ok], uv2[m], cov2[m])
+    mirror = epipolar_chi2(F, uv1[ok], uv2[m], block_diagonal(cov1[ok], cov2[m]))
     return float(np.minimum(plain, CHI2_CAP).sum()), float(np.minimum(mirror, CHI2_CAP).sum()), int(ok.sum())
 
 

@@ -2,8 +2,11 @@
 
 Order: pick the person per view, scale the reported covariances by the calibrated factors, undistort
 (covariance through the undistortion Jacobian), triangulate with the cross-view block, then check the
-result. Anything unusable (missing person, a detector-flagged event, low confidence, a failed
-triangulation) becomes ``ood=True`` with a reason; a failed triangulation or missing person carries no
+result, including that the views agree: a confident joint whose epipolar chi-square (epipolar.py, under
+the same covariances) exceeds ``view_disagreement_chi2`` means one view's keypoint is not where the other
+view's is, beyond anything its sigma allows, so the triangulation lies between two places
+(``views_disagree``). Anything unusable (missing person, a detector-flagged event, low confidence, a failed
+triangulation, views that disagree) becomes ``ood=True`` with a reason; a failed triangulation or missing person carries no
 joints at all, so no non-finite or absurd value is ever published.
 """
 from __future__ import annotations
@@ -17,10 +20,12 @@ import numpy as np
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.cross_view import CrossViewCalibrator, CrossViewModel, normalised_residuals
 from services.pose2d.detector import Detection2D, StereoInput, best
+from services.pose2d.epipolar import epipolar_chi2, fundamental_matrix
 from services.pose2d.triangulation import (
+    input_covariance,
     projection_matrix,
     projective_depths,
-    triangulate,
+    triangulate_with_input_cov,
     undistort_with_cov,
 )
 from services.pose2d.uncertainty import UncertaintyModel
@@ -72,6 +77,7 @@ class StereoPoseEstimator:
         self.cams = (self.cam1.cam, self.cam2.cam)
         self.P1 = projection_matrix(self.cam1.K, self.cam1.R, self.cam1.t)
         self.P2 = projection_matrix(self.cam2.K, self.cam2.R, self.cam2.t)
+        self.F = fundamental_matrix(self.P1, self.P2)
         self.model: CrossViewModel | UncertaintyModel = CrossViewModel.fixed(settings.cross_corr_u, settings.cross_corr_v)
         self.calibrator = CrossViewCalibrator(settings.calibrate_frames) if settings.cross_view == "calibrate" else None
         self.tri_s: list[float] = []  # recent triangulation times (undistort + DLT + propagation)
@@ -132,8 +138,9 @@ class StereoPoseEstimator:
         uv1, c1 = undistort_with_cov(d1.keypoints, c1, self.cam1.K, self.cam1.dist)
         uv2, c2 = undistort_with_cov(d2.keypoints, c2, self.cam2.K, self.cam2.dist)
         reasons = sorted({d.ood_reason or "detector_ood" for d in views if d.ood} | set(extra_reasons))
+        sigma_c = input_covariance(c1, c2, self.model.r12)
         try:
-            X, C = triangulate(self.P1, self.P2, uv1, uv2, c1, c2, cross=self.model.r12, eps=self.s.eps_m)
+            X, C = triangulate_with_input_cov(self.P1, self.P2, uv1, uv2, sigma_c, eps=self.s.eps_m)
         except np.linalg.LinAlgError:  # degenerate geometry (rays parallel): no point at all
             return self.ood_pose(tick, human, source, ",".join(reasons + ["triangulation_singular"]), score)
         self.tri_s.append(time.perf_counter() - t0)
@@ -141,8 +148,15 @@ class StereoPoseEstimator:
         check = check_triangulation(X, C, projective_depths(self.P1, self.P2, X), self.s.max_abs_m, self.s.max_std_m)
         if not check.ok:  # no joints at all: nothing absurd or non-finite leaves this service
             return self.ood_pose(tick, human, source, ",".join(reasons + [f"triangulation_{check.reason}"]), score)
-        if not (np.minimum(d1.confidence, d2.confidence) >= self.s.min_confidence).all():  # NaN counts as low
+        confident = np.minimum(d1.confidence, d2.confidence) >= self.s.min_confidence  # NaN counts as low
+        if not confident.all():
             reasons.append("low_confidence")
+        if self.s.view_disagreement_chi2 > 0:
+            q = epipolar_chi2(self.F, uv1, uv2, sigma_c)
+            if (q[confident] > self.s.view_disagreement_chi2).any():
+                reasons.append("views_disagree")
+                self.log.debug("pose seq=%d views disagree: epipolar chi2 max %.1f > %.1f", tick.seq,
+                               float(np.nanmax(q[confident])), self.s.view_disagreement_chi2)
         try:
             pose = validate(Pose3D, dict(seq=tick.seq, stamp=tick.stamp, human=human, joints=X, covs=C,
                                          ood=bool(reasons), ood_score=score, ood_reason=",".join(reasons), source=source))

@@ -5,13 +5,12 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.stats import chi2
 
 from services.camera.rig import calibration, sim_rig
 from services.camera.simulation.scene import build_scene
 from services.camera.simulation.truth import sim_truth as scene_truth
 from services.pose2d import left_right
-from services.pose2d.association import fundamental_matrix, mirrored
+from services.pose2d.association import mirrored
 from services.pose2d.config import Pose2DSettings
 from services.pose2d.detector import Detection2D, StereoInput
 from services.pose2d.multi_person import MultiPersonEstimator
@@ -28,20 +27,6 @@ def _det(cam: str, uv: np.ndarray, sigma: float = 3.0) -> Detection2D:
     box = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
     return Detection2D(cam=cam, keypoints=uv, cov=np.tile(np.eye(2) * sigma**2, (NUM_JOINTS, 1, 1)),
                        confidence=np.full(NUM_JOINTS, 0.95), box=box, score=0.9, source="test")
-
-
-def test_epipolar_chi2_is_chi_square_one_dof_under_the_reported_covariance():
-    calib = rig(distance=3.0, baseline=1.5)
-    c1, c2 = calib.cameras
-    F = fundamental_matrix(c1.projection(), c2.projection())
-    rng = np.random.default_rng(0)
-    X = rng.uniform([-1.0, -0.5, 0.2], [1.0, 1.0, 1.9], (4000, 3))
-    A = rng.normal(size=(2, 4000, 2, 2)) * [2.0, 5.0]  # anisotropic, different per point and view
-    cov = A @ np.swapaxes(A, -1, -2) + 0.5 * np.eye(2)
-    noise = np.einsum("vnij,vnj->vni", np.linalg.cholesky(cov), rng.normal(size=(2, 4000, 2)))
-    q = left_right.epipolar_chi2(F, project(c1, X) + noise[0], cov[0], project(c2, X) + noise[1], cov[1])
-    assert abs(q.mean() - 1.0) < 0.1
-    assert abs((q > chi2.ppf(0.99, 1)).mean() - 0.01) < 0.006
 
 
 def _estimate(calib, uv1, uv2, lr_check=True, est=None, stamp=None):

@@ -90,11 +90,11 @@ def test_output_the_contract_refuses_is_ood_not_raised(monkeypatch):
 
     calib = rig()
     est = StereoPoseEstimator(calib, Pose2DSettings(cross_view="fixed"), Counters())
-    X0, C0 = sp.triangulate(est.P1, est.P2, project(calib.cameras[0], STANDING), project(calib.cameras[1], STANDING),
-                            np.tile(np.eye(2), (13, 1, 1)), np.tile(np.eye(2), (13, 1, 1)))
+    X0, C0 = sp.triangulate_with_input_cov(est.P1, est.P2, project(calib.cameras[0], STANDING),
+                                           project(calib.cameras[1], STANDING), np.tile(np.eye(4), (13, 1, 1)))
     bad = C0.copy()
     bad[:, 0, 1] += 1e-3  # asymmetric
-    monkeypatch.setattr(sp, "triangulate", lambda *a, **k: (X0, bad))
+    monkeypatch.setattr(sp, "triangulate_with_input_cov", lambda *a, **k: (X0, bad))
     dets = {c.cam: [_det(c.cam, project(c, STANDING))] for c in calib.cameras}
     p = est.estimate(_tick(), dets, "h0", "test")
     assert p.ood and p.joints is None and p.ood_reason == "invalid_not_psd"
