@@ -33,7 +33,10 @@ class ShieldSettings(BaseSettings):
     v_human: float = Field(DEPLOYMENT_SPEED, gt=0.0, description="human speed bound (m/s) for set growth")
     max_data_age_s: float = Field(0.2, gt=0.0, description="occupancy older than this (capture stamp) is stale")
     watchdog_s: float = Field(0.08, gt=0.0, description="no occupancy arrival for this long (s) = missing (2 frame periods at 25 Hz; keeps a hung producer -> STOP under 100 ms)")
-    max_future_s: float = Field(0.05, ge=0.0, description="capture stamp further ahead than this = invalid")
+    max_future_s: float = Field(0.005, ge=0.0, le=1.0, description="clock skew tolerated between the capture "
+                                "clock and the shield's (s): a capture stamp further ahead is refused (future_stamp), "
+                                "and every data age is taken as this much older, so the sets grow over the skew "
+                                "(one host: 0 skew; NTP on a LAN: about 1 ms; PTP: microseconds)")
     reject_hold_s: float = Field(0.5, ge=0.0, description="a rejection on a key without valid data holds STOP this long")
     reaction_time_s: float = Field(0.02, ge=0.0, description="T_r: cycle + transport + controller (s)")
     stopping_time_s: float = Field(0.2, ge=0.0, description="T_s: robot stopping time from full speed (s)")

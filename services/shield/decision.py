@@ -51,8 +51,9 @@ class Verdict:
 
 @dataclass(frozen=True)
 class Trusted:
-    """A person's occupancy that passed every trust check: its set, data age now (>= 0), the growth
-    speed to use, and the best state it allows (SLOW for OOD / fallback sets)."""
+    """A person's occupancy that passed every trust check: its set, the most its data can be old now (its
+    age plus the clock skew tolerated, >= 0), the growth speed to use, and the best state it allows (SLOW
+    for OOD / fallback sets)."""
 
     human: str
     set: HumanSet
@@ -89,10 +90,14 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
     if silent > cfg.watchdog_s:
         return Verdict("STOP", "watchdog", f"no occupancy for {silent:.3f} s > {cfg.watchdog_s} s", **base)
     h = HumanSet.from_occupancy(occ, cfg.base_pose())
-    if age > cfg.max_data_age_s or age > h.horizon_s:
-        return Verdict("STOP", "stale", f"data age {age:.3f} s > {min(cfg.max_data_age_s, h.horizon_s):.3f} s", **base)
+    oldest = age + cfg.max_future_s  # the most the data can be old with the clocks skewed
+    if age > cfg.max_data_age_s or oldest > h.horizon_s:
+        return Verdict("STOP", "stale", f"data age {age:.3f} s (+ skew {cfg.max_future_s:.3f} s) > "
+                       f"{min(cfg.max_data_age_s, h.horizon_s):.3f} s", **base)
     cap: ShieldState = "SLOW" if (occ.ood or occ.fallback) else "CONTINUE"
-    return Trusted(s.human, h, max(age, 0.0), max(cfg.v_human, h.v_max), cap, occ.stamp, occ.mode)
+    # The clocks may disagree by up to max_future_s either way, so the data may be that much older than it
+    # looks: a stamp 3 ms ahead is at most max_future_s - 3 ms old, one 40 ms behind at most 40 ms + it.
+    return Trusted(s.human, h, oldest, max(cfg.v_human, h.v_max), cap, occ.stamp, occ.mode)
 
 
 def roster_trust(roster: RosterState | None, now: float, now_mono: float,

@@ -71,7 +71,8 @@ def test_walking_person_never_touches_a_moving_robot():
 
 
 def test_too_small_sets_are_caught_by_the_check():
-    """Same walk, but the shield believes people move at 0.1 m/s and accepts 0.4 s old data: its
-    sets lag the person by ~0.6 m, and the ground-truth check sees the moving robot touch them."""
-    r = run(walk_speed=1.6, v_shield=0.1, latency=0.4, max_data_age_s=0.6)
+    """Same walk, but the shield believes people move at 0.1 m/s and accepts 0.39 s old data: its
+    sets lag the person by ~0.6 m, and the ground-truth check sees the moving robot touch them (0.39 s:
+    with the clock skew tolerated the data must stay inside the sets' 0.4 s horizon)."""
+    r = run(walk_speed=1.6, v_shield=0.1, latency=0.39, max_data_age_s=0.6)
     assert r["contacts"] > 0

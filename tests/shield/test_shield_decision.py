@@ -20,9 +20,9 @@ CFG = ShieldSettings(require_producer=True)
 WINDOW = CFG.reaction_time_s + CFG.stopping_time_s
 
 
-def expected_pole_clearance(x, r0, v, age):
-    # worst point of the window is its end: r0 + v (age + T_r + T_s)
-    return x - ROBOT_R - (r0 + v * (age + WINDOW))
+def expected_pole_clearance(x, r0, v, age, skew=CFG.max_future_s):
+    # worst point of the window is its end: r0 + v (age + skew + T_r + T_s), the clocks skewed up to max_future_s
+    return x - ROBOT_R - (r0 + v * (age + skew + WINDOW))
 
 
 def pole_verdict(x, age, r0=0.05, v=2.0, mono_age=0.0, **kw):
@@ -41,7 +41,7 @@ def test_clearance_closed_form_and_growth_with_age(age):
 def test_thresholds_continue_slow_stop():
     # place the pole so the predicted clearance lies just outside / inside each band
     def x_for(clearance, age=0.05):
-        return clearance + ROBOT_R + 0.05 + 2.0 * (age + WINDOW)
+        return clearance + ROBOT_R + 0.05 + 2.0 * (age + CFG.max_future_s + WINDOW)
 
     eps = 1e-4
     assert pole_verdict(x_for(CFG.slow_distance_m + eps), 0.05).state == "CONTINUE"
@@ -52,7 +52,7 @@ def test_thresholds_continue_slow_stop():
 
 
 def test_same_distance_older_data_is_more_cautious():
-    x = ROBOT_R + 0.05 + 2.0 * (0.02 + WINDOW) + CFG.slow_distance_m + 0.05  # CONTINUE at age 0.02 s
+    x = ROBOT_R + 0.05 + 2.0 * (0.02 + CFG.max_future_s + WINDOW) + CFG.slow_distance_m + 0.05  # CONTINUE at 0.02 s
     assert pole_verdict(x, 0.02).state == "CONTINUE"
     assert pole_verdict(x, 0.02 + 0.05 / 2.0 + 0.01).state == "SLOW"  # 35 ms older: set grew 7 cm
 
@@ -62,7 +62,8 @@ def test_shield_speed_used_when_faster_than_producer():
     v = pole_verdict(2.0, 0.05, v=1.6)
     # steps grow at 1.6 from the message, the shield adds 2.0 m/s beyond each step offset
     h = HumanSet.from_occupancy(pole_occupancy(2.0, 0.05, stamp=time.time(), v_max=1.6))
-    s = min_separation(h, ROBOT, 0.05, 0.05 + WINDOW, 2.0)
+    oldest = 0.05 + CFG.max_future_s
+    s = min_separation(h, ROBOT, oldest, oldest + WINDOW, 2.0)
     assert v.clearance_m == pytest.approx(s.clearance, abs=1e-5)  # epoch stamps resolve ~0.2 us: 2 m/s x that
     assert s.clearance < expected_pole_clearance(2.0, 0.05, 1.6, 0.05)
 
@@ -91,6 +92,18 @@ def test_watchdog_stops_when_arrivals_cease():
     v = pole_verdict(5.0, 0.02, mono_age=CFG.watchdog_s + 0.01)
     assert v.state == "STOP" and v.reason == "watchdog"
     assert pole_verdict(5.0, 0.02, mono_age=CFG.watchdog_s - 0.01).state == "CONTINUE"
+
+
+@pytest.mark.parametrize("age", [-0.003, 0.0, 0.04])
+def test_sets_grow_over_the_clock_skew_tolerated(age):
+    """A stamp a few ms ahead is no fresher than a current one: with up to max_future_s of skew either way
+    the data may be age + max_future_s old (before: the age was clamped to 0, the skew ignored)."""
+    for skew in (0.005, 0.05):
+        cfg = ShieldSettings(require_producer=True, max_future_s=skew)
+        now = time.time()
+        occ = pole_occupancy(2.0, 0.05, stamp=now - age, v_max=2.0)
+        v = assess_stream(stream(occ, t_rx_mono=100.0), now, 100.0, ROBOT, cfg)
+        assert v.clearance_m == pytest.approx(expected_pole_clearance(2.0, 0.05, 2.0, age, skew), abs=1e-5)
 
 
 def test_future_stamp_stops():
