@@ -10,8 +10,8 @@
    artefact): raw detector sigma vs the shipped artefact models/pose2d_uncertainty_sim.json.
 3. Tracking on the two_person scenario (simulated detector): id switches, ids created, matched frames.
 4. A left/right swap in one view (services/pose2d/left_right.py): the simulated detector's detections with
-   one person's left and right joints exchanged in one view for episodes of 5-15 frames (a fifth of the
-   frames), on the shipped rig and on a narrow one (25 deg apart); the defaults (``lr_check``, with the
+   one person's left and right joints exchanged in one view for episodes of 5-15 frames (about a sixth
+   of the frames), on the shipped rig and on a narrow one (25 deg apart); the defaults (``lr_check``, with the
    views-disagree check of section 5) beside the previous code's rules (``previous``: as detected unless
    only the mirrored labelling passes the gate, no views-disagree check), on the same detections in the
    same run. A published valid pose is ``valid_wrong`` when a joint is more than 0.2 m off
@@ -206,6 +206,15 @@ def _outcomes(poses: list, truths: tuple, corrupted: set[str], out: dict[str, di
         row["ood" if p.ood else "valid_wrong" if wrong else "valid_right"] += 1
 
 
+def _rates(counts: dict[str, dict[str, int]]) -> dict[str, Any]:
+    """Per kind of pose: each outcome's share (%) and the number of poses."""
+    out: dict[str, Any] = {}
+    for kind, c in counts.items():
+        n = sum(c.values())
+        out[kind] = {f"{k}_pct": 100.0 * v / max(n, 1) for k, v in c.items()} | {"poses": n}
+    return out
+
+
 def bench_lr_swap(frames: int, seeds: list[int]) -> dict[str, Any]:
     """Section 4 of the module docstring."""
     from services.pose2d.association import mirrored
@@ -247,10 +256,7 @@ def bench_lr_swap(frames: int, seeds: list[int]) -> dict[str, Any]:
                                 dets[cam][i] = mirrored(dets[cam][i])
                                 swapped.add(t.human)
                         _outcomes(est.estimate(tick, dets, "simulated"), truths, swapped, counts, "swapped")
-            rows: dict[str, Any] = {}
-            for kind, c in counts.items():
-                n = max(sum(c.values()), 1)
-                rows[kind] = {f"{k}_pct": 100.0 * v / n for k, v in c.items()} | {"poses": sum(c.values())}
+            rows = _rates(counts)
             rows["decided_by"] = {k.split("association.lr_", 1)[1]: v for k, v in counters.snapshot().items()
                                   if k.startswith("association.lr_") and k not in
                                   ("association.lr_swap_suspected", "association.lr_ambiguous")}
@@ -293,11 +299,7 @@ def bench_view_disagreement(frames: int, seeds: list[int]) -> dict[str, Any]:
                     dets[cam][0] = replace(d, keypoints=uv)
                     moved.add(truths[0].human)
                 _outcomes(est.estimate(tick, dets, "simulated"), truths, moved, counts, "displaced")
-        rows: dict[str, Any] = {}
-        for kind, c in counts.items():
-            n = max(sum(c.values()), 1)
-            rows[kind] = {f"{k}_pct": 100.0 * v / n for k, v in c.items()} | {"poses": sum(c.values())}
-        result[rule] = rows | {"view_disagreement_chi2": chi2_max}
+        result[rule] = _rates(counts) | {"view_disagreement_chi2": chi2_max}
     result["setup"] = {"scenario": "approach_reach", "seeds": seeds, "frames": frames, "displaced_share": 0.2,
                        "displacement_px": [10, 80], "joints": [1, 3], "rig": "shipped (70 deg)",
                        "data": "SIMULATED detector on simulator truth, displacements injected by the bench"}
