@@ -45,9 +45,9 @@ ACCEPT_Q = 0.99  # chi-square(n) quantile below which a labelling explains the v
 REJECT_Q = 0.999  # and above which it does not
 HARMLESS_Q = 0.99  # the other labelling inside this ellipsoid of the as-detected pose at every joint: no matter
 TRACK_MARGIN = 0.5  # the track's pose must lie this much nearer one labelling (track_vote's t, in [-1, 1] on the segment)
-# No adult's shoulder (hip) keypoints lie farther apart: biacromial breadth is under 0.45 m even for large
-# men (ANSUR II) and the keypoints sit inside it; hip joint centres are about 0.2-0.3 m apart. The slack
-# covers triangulation noise of several centimetres per joint.
+# No adult's shoulder (hip) keypoints lie farther apart: biacromial breadth, across the outer ends of the
+# shoulder blades, is about 0.4 m in adult men and rarely near 0.5 m, and the keypoints sit inside it; hip
+# joint centres are about 0.2-0.3 m apart. The slack covers triangulation noise of centimetres per joint.
 MAX_SHOULDER_M = 0.55
 MAX_HIP_M = 0.45
 MIRROR = np.arange(NUM_JOINTS)
