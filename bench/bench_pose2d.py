@@ -33,6 +33,7 @@ import os
 import platform
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -152,6 +153,14 @@ def bench_coverage(seeds: int) -> dict[str, Any]:
             "data": "SIMULATED detector on simulator truth"}
 
 
+def _ticks(scene: Any, scenario: str, cams: list, names: tuple[str, ...], frames: int) -> Iterator[tuple[tuple, StereoInput]]:
+    """The scene's people's simulator truth and the stereo tick carrying it, ``frames`` ticks at 25 Hz ending now."""
+    t0 = time.time() - frames * DT
+    for k in range(frames):
+        truths = tuple(sim_truth(h, scenario, j, cams, k, t0 + k * DT) for h, j in scene.poses_at(k * DT).items())
+        yield truths, StereoInput(truths[0].stamp, k, names, truths=truths)
+
+
 def bench_tracking(frames: int, seed: int) -> dict[str, Any]:
     """Two-person scenario through the simulated detector and the multi-person estimator; a valid pose
     counts for the true person nearest to it (mean joint error < 0.3 m)."""
@@ -161,14 +170,11 @@ def bench_tracking(frames: int, seed: int) -> dict[str, Any]:
     s = Pose2DSettings(seed=seed)
     est = MultiPersonEstimator(calib, s, Counters())
     det = SimulatedDetector(s, calib)
-    t0 = time.time() - frames * DT
     last: dict[str, str] = {}
     switches, matched, ood, published = 0, 0, 0, 0
     ids: set[str] = set()
     times = []
-    for k in range(frames):
-        truths = tuple(sim_truth(h, "two_person", j, cams, k, t0 + k * DT) for h, j in scene.poses_at(k * DT).items())
-        tick = StereoInput(truths[0].stamp, k, est.cams, truths=truths)
+    for truths, tick in _ticks(scene, "two_person", cams, est.cams, frames):
         dets = det.detect(tick)
         t1 = time.perf_counter()
         poses = est.estimate(tick, dets, "simulated")
@@ -237,11 +243,7 @@ def bench_lr_swap(frames: int, seeds: list[int]) -> dict[str, Any]:
                     scene = build_scene(scenario, seed)
                     rng = np.random.default_rng(seed)
                     episode: dict[str, tuple[str, int]] = {}  # human -> (camera, frames left)
-                    t0 = time.time() - frames * DT
-                    for k in range(frames):
-                        truths = tuple(sim_truth(h, scenario, j, cams, k, t0 + k * DT)
-                                       for h, j in scene.poses_at(k * DT).items())
-                        tick = StereoInput(truths[0].stamp, k, est.cams, truths=truths)
+                    for truths, tick in _ticks(scene, scenario, cams, est.cams, frames):
                         dets = det.detect(tick)
                         swapped: set[str] = set()
                         for t in truths:
@@ -282,11 +284,7 @@ def bench_view_disagreement(frames: int, seeds: list[int]) -> dict[str, Any]:
             est, det, scene = MultiPersonEstimator(calib, s, Counters()), SimulatedDetector(s, calib), build_scene(
                 "approach_reach", seed)
             rng = np.random.default_rng(100 + seed)
-            t0 = time.time() - frames * DT
-            for k in range(frames):
-                truths = tuple(sim_truth(h, "approach_reach", j, cams, k, t0 + k * DT)
-                               for h, j in scene.poses_at(k * DT).items())
-                tick = StereoInput(truths[0].stamp, k, est.cams, truths=truths)
+            for truths, tick in _ticks(scene, "approach_reach", cams, est.cams, frames):
                 dets = det.detect(tick)
                 moved: set[str] = set()
                 if rng.random() < 0.2:  # 1-3 joints of one view placed 10-80 px off, the sigma unchanged

@@ -25,3 +25,12 @@ JOINT_INDEX: dict[str, int] = {name: i for i, name in enumerate(JOINT_NAMES)}
 # Left/right pairs (indices) for mirroring augmentation and checks.
 MIRROR_PAIRS: tuple[tuple[int, int], ...] = ((1, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12))
 
+def _mirror_index() -> tuple[int, ...]:
+    idx = list(range(NUM_JOINTS))
+    for a, b in MIRROR_PAIRS:
+        idx[a], idx[b] = b, a
+    return tuple(idx)
+
+
+# The joint order with left and right exchanged: X[MIRROR_INDEX] is the mirrored labelling of X.
+MIRROR_INDEX: tuple[int, ...] = _mirror_index()

@@ -95,10 +95,9 @@ class CrossViewAssociator:
             for j, ((b, cb), db) in enumerate(zip(und2, view2)):
                 c_plain = self._score(a, b, da, db)
                 c_mirror = self._score(a, b[_MIRROR], da, mirrored(db))
-                X = triangulate_points(self.P1, self.P2, a, b)
                 use_mirror = c_plain > self.gate >= c_mirror
                 if self.lr_check and max(c_plain, c_mirror) <= self.gate:
-                    _, C = triangulate_with_input_cov(self.P1, self.P2, a, b, block_diagonal(ca, cb))
+                    X, C = triangulate_with_input_cov(self.P1, self.P2, a, b, block_diagonal(ca, cb))
                     Xm = triangulate_points(self.P1, self.P2, a, b[_MIRROR])
                     sums = left_right.epipolar_sums(self.F, a, ca, da.confidence, b, cb, db.confidence,
                                                     self.min_confidence)
@@ -107,8 +106,8 @@ class CrossViewAssociator:
                     use_mirror, ambiguous[i, j] = label == "mirrored", label == "ambiguous"
                     if use_mirror:
                         X = Xm
-                elif use_mirror:
-                    X = triangulate_points(self.P1, self.P2, a, b[_MIRROR])
+                else:
+                    X = triangulate_points(self.P1, self.P2, a, b[_MIRROR] if use_mirror else b)
                 epi[i, j] = c_mirror if use_mirror else c_plain
                 is_mirror[i, j] = use_mirror
                 cents[i, j] = np.median(X, axis=0) if np.isfinite(X).all() else np.nan

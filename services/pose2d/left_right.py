@@ -38,7 +38,7 @@ from scipy.stats import chi2
 
 from services.pose2d.epipolar import block_diagonal, epipolar_chi2
 from shared.joints import JOINT_INDEX as J
-from shared.joints import MIRROR_PAIRS, NUM_JOINTS
+from shared.joints import MIRROR_INDEX, NUM_JOINTS
 
 CHI2_CAP = 16.0  # per-joint cap on the epipolar chi-square (4 sigma): an outlier joint counts at most this
 ACCEPT_Q = 0.99  # chi-square(n) quantile below which a labelling explains the views
@@ -50,9 +50,7 @@ TRACK_MARGIN = 0.5  # the track's pose must lie this much nearer one labelling (
 # joint centres are about 0.2-0.3 m apart. The slack covers triangulation noise of centimetres per joint.
 MAX_SHOULDER_M = 0.55
 MAX_HIP_M = 0.45
-MIRROR = np.arange(NUM_JOINTS)
-for _a, _b in MIRROR_PAIRS:
-    MIRROR[_a], MIRROR[_b] = _b, _a
+MIRROR = np.array(MIRROR_INDEX)
 
 Labelling = Literal["as_detected", "mirrored", "ambiguous"]
 

@@ -20,7 +20,6 @@ from services.pose2d.detector import Detection2D, StereoInput
 from services.pose2d.single_view import GuardZone, ViewRay, viewing_ray
 from services.pose2d.stereo_pose import StereoPoseEstimator
 from services.pose2d.tracking import Observation, PersonTracker, centroid
-from shared.joints import NUM_JOINTS
 from shared.messages import Calibration, CameraModel, Pose3D
 from shared.metrics import Counters
 
@@ -49,7 +48,7 @@ class MultiPersonEstimator:
         v1, v2 = dets.get(self.cams[0], []), dets.get(self.cams[1], [])
         pairs, un1, un2 = self.associator.associate(
             v1, v2, self.tracker.predicted(tick.stamp),
-            self.tracker.references(tick.stamp, self.s.lr_reference_max_age_s, NUM_JOINTS))
+            self.tracker.references(tick.stamp, self.s.lr_reference_max_age_s))
         if un1 or un2:
             self.counters.inc("association.single_view", len(un1) + len(un2))
         poses: list[Pose3D] = []

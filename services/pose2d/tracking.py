@@ -34,6 +34,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from services.pose2d.single_view import GuardZone, ViewRay
+from shared.joints import NUM_JOINTS
 
 INFEASIBLE = 1e6
 VELOCITY_SMOOTHING = 0.3  # weight of the newest finite-difference velocity (exponential smoothing)
@@ -138,10 +139,10 @@ class PersonTracker:
         """Predicted centroids [T, 3] of the live tracks (order of :attr:`tracks`)."""
         return np.array([t.predict(stamp) for t in self.tracks.values()]).reshape(-1, 3)
 
-    def references(self, stamp: float, max_age_s: float, num_joints: int) -> np.ndarray:
+    def references(self, stamp: float, max_age_s: float) -> np.ndarray:
         """Each live track's last valid pose moved with its centroid velocity to ``stamp`` [T, J, 3]; NaN
         for a track without one in the last ``max_age_s`` (limbs go anywhere in longer)."""
-        out = np.full((len(self.tracks), num_joints, 3), np.nan)
+        out = np.full((len(self.tracks), NUM_JOINTS, 3), np.nan)
         for k, t in enumerate(self.tracks.values()):
             age = stamp - t.joints_stamp
             if t.joints is not None and 0.0 <= age <= max_age_s:

@@ -64,6 +64,13 @@ class Trusted:
     mode: str = "iso13855"  # the occupancy's set type
 
 
+def oldest_age(now: float, stamp: float, cfg: ShieldSettings) -> float:
+    """The most a capture at ``stamp`` can be old at ``now`` (s, >= 0 for any stamp the checks accept): the
+    clocks may disagree by up to ``max_future_s`` either way, so a stamp 3 ms ahead is up to max_future_s - 3 ms
+    old, one 40 ms behind up to 40 ms + max_future_s. Every set the shield grows starts from this age."""
+    return now - stamp + cfg.max_future_s
+
+
 def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings) -> Trusted | Verdict | None:
     """Trust checks of one occupancy key: a :class:`Trusted` set, a STOP :class:`Verdict` saying why
     not, or None for a key that only ever carried rejected messages long ago (``reject_hold_s``), so
@@ -90,13 +97,11 @@ def check_trust(s: StreamState, now: float, now_mono: float, cfg: ShieldSettings
     if silent > cfg.watchdog_s:
         return Verdict("STOP", "watchdog", f"no occupancy for {silent:.3f} s > {cfg.watchdog_s} s", **base)
     h = HumanSet.from_occupancy(occ, cfg.base_pose())
-    oldest = age + cfg.max_future_s  # the most the data can be old with the clocks skewed
+    oldest = oldest_age(now, occ.stamp, cfg)
     if age > cfg.max_data_age_s or oldest > h.horizon_s:
         return Verdict("STOP", "stale", f"data age {age:.3f} s (+ skew {cfg.max_future_s:.3f} s) > "
                        f"{min(cfg.max_data_age_s, h.horizon_s):.3f} s", **base)
     cap: ShieldState = "SLOW" if (occ.ood or occ.fallback) else "CONTINUE"
-    # The clocks may disagree by up to max_future_s either way, so the data may be that much older than it
-    # looks: a stamp 3 ms ahead is at most max_future_s - 3 ms old, one 40 ms behind at most 40 ms + it.
     return Trusted(s.human, h, oldest, max(cfg.v_human, h.v_max), cap, occ.stamp, occ.mode)
 
 
@@ -253,7 +258,8 @@ def decide_verified(streams: list[StreamState], now: float, now_mono: float, pro
             ages.append(t.data_age_s)
         if cfg.degraded_policy == "worst_case" and t.reason in WORST_CASE_REASONS and s.rec is not None:
             h = HumanSet.from_occupancy(s.rec.msg, cfg.base_pose()).worst_case()
-            trusted.append(Trusted(t.human, h, max(now - h.stamp, 0.0), max(cfg.v_human, h.v_max), "SLOW", h.stamp))
+            trusted.append(Trusted(t.human, h, max(oldest_age(now, h.stamp, cfg), 0.0), max(cfg.v_human, h.v_max),
+                                   "SLOW", h.stamp))
         else:  # e.g. a key that only ever carried rejected messages: no pose to grow from
             unreplaced.append(t)
     roster_stops = roster_verdicts(roster, streams, now, now_mono, cfg)

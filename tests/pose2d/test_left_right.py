@@ -109,10 +109,10 @@ def test_ambiguous_pair_without_a_track_is_published_ood():
 def test_tracker_reference_is_the_last_valid_pose_and_goes_stale():
     tr = PersonTracker()
     tr.step(0.0, [Observation(np.median(STANDING, axis=0), STANDING)])
-    assert np.allclose(tr.references(0.04, 0.2, NUM_JOINTS)[0], STANDING)
-    assert np.isnan(tr.references(0.3, 0.2, NUM_JOINTS)).all()
+    assert np.allclose(tr.references(0.04, 0.2)[0], STANDING)
+    assert np.isnan(tr.references(0.3, 0.2)).all()
     tr.step(0.04, [Observation(np.median(STANDING, axis=0), None)])  # an OOD pose: the reference stays
-    assert np.allclose(tr.references(0.08, 0.2, NUM_JOINTS)[0], STANDING, atol=0.05)
+    assert np.allclose(tr.references(0.08, 0.2)[0], STANDING, atol=0.05)
 
 
 def _scenario_run(lr_check: bool, swap_frames: range, frames: int = 150):
